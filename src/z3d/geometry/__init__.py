@@ -1,0 +1,1 @@
+"""z3d.geometry"""
