@@ -1,1 +1,1 @@
-"""z3d.heads"""
+"""Prediction heads on aggregated tokens: DPT (dense) and camera."""

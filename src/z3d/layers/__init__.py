@@ -1,1 +1,1 @@
-"""z3d.layers"""
+"""Shared transformer building blocks (attention, MLP, RoPE, LayerScale, blocks)."""

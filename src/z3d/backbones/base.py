@@ -1,0 +1,142 @@
+"""The backbone interface Z3D uses, shared by VGGT, WorldMirror and VGGT-Ω.
+
+A 3D foundation model ("3DFM") here is anything that (1) encodes images into tokens at its
+DPT taps, (2) decodes depth from (possibly predicted) patch tokens at those taps, and
+(3) predicts cameras. Z3D diffuses the tokens of one tap (``target_tap``) of the target
+views and decodes them with the frozen DPT head; how the other taps are filled is
+DECISIONS §2 (``FillMode``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Literal, Protocol, runtime_checkable
+
+import torch
+
+FillMode = Literal["replicate", "zeros", "source_mean"]
+FILL_MODES: tuple[FillMode, ...] = ("replicate", "zeros", "source_mean")
+
+
+@dataclass(frozen=True)
+class BackboneTokens:
+    """Tokens of a batch of image sequences at the DPT taps.
+
+    Attributes:
+        taps: one ``[B, S, P', C]`` tensor per DPT tap, special tokens included.
+        tap_layers: the aggregator layer index of each tap.
+        patch_start_idx: number of special tokens before the patches of each frame.
+        grid: the patch grid ``(h, w)``; ``P' = patch_start_idx + h*w``.
+        image_size: ``(H, W)`` pixels.
+        special_tokens: the last layer's special tokens ``[B, S, patch_start_idx, C]``
+            (the camera head reads these).
+        all_layers: every layer's tokens, only when asked for.
+    """
+
+    taps: tuple[torch.Tensor, ...]
+    tap_layers: tuple[int, ...]
+    patch_start_idx: int
+    grid: tuple[int, int]
+    image_size: tuple[int, int]
+    special_tokens: torch.Tensor
+    all_layers: tuple[torch.Tensor, ...] | None = None
+
+    def patch_taps(self) -> tuple[torch.Tensor, ...]:
+        """Patch tokens only: one ``[B, S, h*w, C]`` tensor per tap."""
+        return tuple(t[:, :, self.patch_start_idx :] for t in self.taps)
+
+
+@dataclass(frozen=True)
+class DepthPrediction:
+    """Depth decoded by a backbone's DPT head: ``depth`` and ``conf`` are ``[B, S, H, W]``."""
+
+    depth: torch.Tensor
+    conf: torch.Tensor
+
+
+@dataclass(frozen=True)
+class CameraPrediction:
+    """Cameras predicted by a backbone (frame 0 defines the world frame, scale is relative).
+
+    Attributes:
+        pose_enc: ``[B, S, 9]`` absT_quaR_FoV (camera-from-world, OpenCV).
+        cam_from_world: ``[B, S, 4, 4]``.
+        K: ``[B, S, 3, 3]`` pixels (VGGT convention: principal point at (W/2, H/2)).
+    """
+
+    pose_enc: torch.Tensor
+    cam_from_world: torch.Tensor
+    K: torch.Tensor
+
+
+@runtime_checkable
+class TokenBackbone(Protocol):
+    """What Z3D needs from a frozen 3DFM."""
+
+    @property
+    def tap_layers(self) -> tuple[int, ...]: ...
+
+    @property
+    def target_tap(self) -> int: ...
+
+    @property
+    def token_dim(self) -> int: ...
+
+    @property
+    def patch_size(self) -> int: ...
+
+    @property
+    def patch_start_idx(self) -> int: ...
+
+    def encode(self, images: torch.Tensor, *, return_all_layers: bool = False) -> BackboneTokens: ...
+
+    def decode_depth(self, patch_taps: Sequence[torch.Tensor], *, grid: tuple[int, int]) -> DepthPrediction: ...
+
+    def predict_cameras(self, tokens: BackboneTokens) -> CameraPrediction: ...
+
+
+def fill_taps(
+    available: Mapping[int, torch.Tensor],
+    *,
+    num_taps: int,
+    fill: FillMode,
+    source_taps: Sequence[torch.Tensor] | None = None,
+) -> list[torch.Tensor]:
+    """Complete a subset of patch-token taps to all ``num_taps`` DPT inputs (DECISIONS §2).
+
+    Args:
+        available: tap index (0-based position in the backbone's taps) -> patch tokens
+            ``[B, S, P, C]``; at least one.
+        num_taps: how many taps the DPT head consumes.
+        fill: ``replicate`` copies the nearest available tap (ties go to the deeper one);
+            ``zeros`` fills zeros; ``source_mean`` fills each missing tap with the mean over
+            source views of that tap, broadcast to every target view.
+        source_taps: per tap, source-view patch tokens ``[B, S_src, P, C]`` (``source_mean`` only).
+
+    Returns:
+        ``num_taps`` tensors ``[B, S, P, C]``.
+    """
+    if not available:
+        raise ValueError("fill_taps: 'available' is empty; give at least one tap")
+    bad = [k for k in available if not 0 <= k < num_taps]
+    if bad:
+        raise ValueError(f"fill_taps: tap indices {bad} are outside 0..{num_taps - 1}")
+    if fill not in FILL_MODES:
+        raise ValueError(f"fill_taps: fill must be one of {FILL_MODES}, got {fill!r}")
+    ref = next(iter(available.values()))
+    out: list[torch.Tensor] = []
+    for k in range(num_taps):
+        if k in available:
+            out.append(available[k])
+        elif fill == "replicate":
+            nearest = min(available, key=lambda j: (abs(j - k), -j))
+            out.append(available[nearest])
+        elif fill == "zeros":
+            out.append(torch.zeros_like(ref))
+        else:
+            if source_taps is None or len(source_taps) != num_taps:
+                raise ValueError("fill_taps: fill='source_mean' needs source_taps, one per tap")
+            mean = source_taps[k].mean(dim=1, keepdim=True)  # [B, 1, P, C]
+            out.append(mean.expand_as(ref))
+    return out
