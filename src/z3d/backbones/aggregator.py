@@ -46,7 +46,9 @@ class AggregatorConfig:
                 f"AggregatorConfig: image_encoder.embed_dim {self.image_encoder.embed_dim} != embed_dim {self.embed_dim}"
             )
         if self.depth % self.aa_block_size != 0:
-            raise ValueError(f"AggregatorConfig: depth {self.depth} not divisible by aa_block_size {self.aa_block_size}")
+            raise ValueError(
+                f"AggregatorConfig: depth {self.depth} not divisible by aa_block_size {self.aa_block_size}"
+            )
 
     @property
     def patch_start_idx(self) -> int:
@@ -95,12 +97,20 @@ class Aggregator(nn.Module):
         self.global_blocks = nn.ModuleList(make_block() for _ in range(c.depth))
         self.camera_token = nn.Parameter(torch.randn(1, 2, 1, c.embed_dim) * 1e-6)
         self.register_token = nn.Parameter(torch.randn(1, 2, c.num_register_tokens, c.embed_dim) * 1e-6)
-        self.register_buffer("_resnet_mean", torch.tensor(c.image_mean).view(1, 1, 3, 1, 1), persistent=False)
-        self.register_buffer("_resnet_std", torch.tensor(c.image_std).view(1, 1, 3, 1, 1), persistent=False)
 
     def normalize(self, images: torch.Tensor) -> torch.Tensor:
-        """ImageNet-normalise ``[B, S, 3, H, W]`` images in [0, 1]."""
-        return (images - self._resnet_mean) / self._resnet_std
+        """ImageNet-normalise ``[B, S, 3, H, W]`` images in [0, 1].
+
+        The statistics come from the config rather than buffers, so a model built on the meta
+        device and loaded with ``assign=True`` has nothing left to materialise.
+        """
+        mean = torch.tensor(self.config.image_mean, device=images.device, dtype=images.dtype).view(
+            1, 1, 3, 1, 1
+        )
+        std = torch.tensor(self.config.image_std, device=images.device, dtype=images.dtype).view(
+            1, 1, 3, 1, 1
+        )
+        return (images - mean) / std
 
     def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
         """Aggregate a batch of image sequences.
@@ -118,7 +128,9 @@ class Aggregator(nn.Module):
         B, S, _, H, W = images.shape
         ps = self.config.image_encoder.patch_size
         if H % ps or W % ps:
-            raise ValueError(f"images: H={H}, W={W} must be multiples of the patch size {ps} (preprocess first)")
+            raise ValueError(
+                f"images: H={H}, W={W} must be multiples of the patch size {ps} (preprocess first)"
+            )
         h, w = H // ps, W // ps
         x = self.normalize(images).reshape(B * S, 3, H, W)  # [B*S, 3, H, W]
         patches = self.patch_embed(x)  # [B*S, h*w, C]

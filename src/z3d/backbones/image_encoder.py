@@ -58,7 +58,9 @@ class DinoV2(nn.Module):
         self.config = config
         c = config
         if c.img_size % c.patch_size != 0:
-            raise ValueError(f"DinoV2Config: img_size {c.img_size} is not a multiple of patch_size {c.patch_size}")
+            raise ValueError(
+                f"DinoV2Config: img_size {c.img_size} is not a multiple of patch_size {c.patch_size}"
+            )
         self.grid_size = c.img_size // c.patch_size
         self.patch_embed = PatchEmbed(c.patch_size, 3, c.embed_dim)
         self.cls_token = nn.Parameter(torch.zeros(1, 1, c.embed_dim))
@@ -66,7 +68,13 @@ class DinoV2(nn.Module):
         self.register_tokens = nn.Parameter(torch.zeros(1, c.num_register_tokens, c.embed_dim))
         self.mask_token = nn.Parameter(torch.zeros(1, c.embed_dim))  # used only by masked pre-training
         self.blocks = nn.ModuleList(
-            Block(c.embed_dim, c.num_heads, mlp_ratio=c.mlp_ratio, norm_eps=c.norm_eps, init_values=c.init_values)
+            Block(
+                c.embed_dim,
+                c.num_heads,
+                mlp_ratio=c.mlp_ratio,
+                norm_eps=c.norm_eps,
+                init_values=c.init_values,
+            )
             for _ in range(c.depth)
         )
         self.norm = nn.LayerNorm(c.embed_dim, eps=c.norm_eps)
@@ -94,7 +102,11 @@ class DinoV2(nn.Module):
         else:
             kwargs = {"size": (h, w)}
         patch_pos = F.interpolate(
-            patch_pos, mode="bicubic", antialias=self.config.interpolate_antialias, align_corners=False, **kwargs
+            patch_pos,
+            mode="bicubic",
+            antialias=self.config.interpolate_antialias,
+            align_corners=False,
+            **kwargs,
         )  # [1, C, h, w]
         patch_pos = patch_pos.permute(0, 2, 3, 1).reshape(1, h * w, dim)  # [1, h*w, C]
         return torch.cat([cls_pos, patch_pos], dim=1).to(self.pos_embed.dtype)  # [1, 1 + h*w, C]

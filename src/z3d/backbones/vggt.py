@@ -59,13 +59,21 @@ class VGGTConfig:
             if head is None:
                 continue
             if head.dim_in != token_dim:
-                raise ValueError(f"VGGTConfig.{name}.dim_in {head.dim_in} != aggregator token_dim {token_dim}")
+                raise ValueError(
+                    f"VGGTConfig.{name}.dim_in {head.dim_in} != aggregator token_dim {token_dim}"
+                )
             if head.patch_size != ps:
-                raise ValueError(f"VGGTConfig.{name}.patch_size {head.patch_size} != image encoder patch {ps}")
+                raise ValueError(
+                    f"VGGTConfig.{name}.patch_size {head.patch_size} != image encoder patch {ps}"
+                )
             if len(head.out_channels) != len(self.out_indices):
-                raise ValueError(f"VGGTConfig.{name}: {len(head.out_channels)} out_channels for {len(self.out_indices)} taps")
+                raise ValueError(
+                    f"VGGTConfig.{name}: {len(head.out_channels)} out_channels for {len(self.out_indices)} taps"
+                )
         if self.camera_head is not None and self.camera_head.dim_in != token_dim:
-            raise ValueError(f"VGGTConfig.camera_head.dim_in {self.camera_head.dim_in} != token_dim {token_dim}")
+            raise ValueError(
+                f"VGGTConfig.camera_head.dim_in {self.camera_head.dim_in} != token_dim {token_dim}"
+            )
 
 
 @dataclass(frozen=True)
@@ -194,7 +202,9 @@ def vggt_1b(*, device: torch.device | str | None = None) -> VGGT:
         return VGGT(vggt_1b_config())
 
 
-def vggt_toy_config(*, embed_dim: int = 96, depth: int = 8, num_heads: int = 4, img_size: int = 112) -> VGGTConfig:
+def vggt_toy_config(
+    *, embed_dim: int = 96, depth: int = 8, num_heads: int = 4, img_size: int = 112
+) -> VGGTConfig:
     """A toy-world-sized VGGT: same code path as VGGT-1B, four DPT taps, 112² input."""
     taps = tuple(round(depth * f) - 1 for f in (5 / 24, 12 / 24, 18 / 24, 1.0))
     encoder = DinoV2Config(img_size=img_size, embed_dim=embed_dim, depth=2, num_heads=num_heads)
@@ -288,7 +298,9 @@ def config_from_sidecar(sidecar: dict) -> VGGTConfig:
             fl_act=ch["fl_act"],
         )
     if ph is not None and ph["intermediate_layer_idx"] != dh["intermediate_layer_idx"]:
-        raise ValueError("reference config: depth and point heads read different layers; z3d shares one set of taps")
+        raise ValueError(
+            "reference config: depth and point heads read different layers; z3d shares one set of taps"
+        )
     taps = tuple(dh["intermediate_layer_idx"])
     return VGGTConfig(
         aggregator=aggregator,

@@ -8,7 +8,9 @@ import typer
 
 
 def convert(
-    checkpoint: Path = typer.Argument(..., help="upstream checkpoint (.pt read with weights_only=True, or .safetensors)"),
+    checkpoint: Path = typer.Argument(
+        ..., help="upstream checkpoint (.pt read with weights_only=True, or .safetensors)"
+    ),
     out: Path = typer.Option(..., "--out", help="output directory (written atomically)"),
     arch: str = typer.Option("vggt_1b", "--arch", help="backbone preset the checkpoint belongs to"),
 ) -> None:

@@ -60,7 +60,10 @@ class CameraHead(nn.Module):
         self.config = config
         c = config
         self.trunk = nn.Sequential(
-            *(Block(c.dim_in, c.num_heads, mlp_ratio=c.mlp_ratio, init_values=c.init_values) for _ in range(c.trunk_depth))
+            *(
+                Block(c.dim_in, c.num_heads, mlp_ratio=c.mlp_ratio, init_values=c.init_values)
+                for _ in range(c.trunk_depth)
+            )
         )
         self.token_norm = nn.LayerNorm(c.dim_in)
         self.trunk_norm = nn.LayerNorm(c.dim_in)
@@ -73,10 +76,17 @@ class CameraHead(nn.Module):
     def _activate(self, pred: torch.Tensor) -> torch.Tensor:
         c = self.config
         return torch.cat(
-            [_act(pred[..., :3], c.trans_act), _act(pred[..., 3:7], c.quat_act), _act(pred[..., 7:], c.fl_act)], dim=-1
+            [
+                _act(pred[..., :3], c.trans_act),
+                _act(pred[..., 3:7], c.quat_act),
+                _act(pred[..., 7:], c.fl_act),
+            ],
+            dim=-1,
         )
 
-    def forward(self, camera_tokens: torch.Tensor, *, num_iterations: int | None = None) -> list[torch.Tensor]:
+    def forward(
+        self, camera_tokens: torch.Tensor, *, num_iterations: int | None = None
+    ) -> list[torch.Tensor]:
         """Refine the pose encoding.
 
         Args:

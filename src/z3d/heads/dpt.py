@@ -64,7 +64,9 @@ def _sincos(coord: torch.Tensor, dim: int, omega_0: float = 100.0) -> torch.Tens
 def uv_pos_embed(h: int, w: int, channels: int, aspect_ratio: float, *, device, dtype) -> torch.Tensor:
     """DPT's UV sin/cos embedding ``[channels, h, w]`` (channel order sin u, cos u, sin v, cos v)."""
     grid = _uv_grid(h, w, aspect_ratio, device=device, dtype=torch.float32).reshape(-1, 2)  # [h*w, 2]
-    emb = torch.cat([_sincos(grid[:, 0], channels // 2), _sincos(grid[:, 1], channels // 2)], dim=-1)  # [h*w, Cf]
+    emb = torch.cat(
+        [_sincos(grid[:, 0], channels // 2), _sincos(grid[:, 1], channels // 2)], dim=-1
+    )  # [h*w, Cf]
     return emb.reshape(h, w, channels).permute(2, 0, 1).to(dtype)  # [Cf, h, w]
 
 
@@ -196,7 +198,9 @@ class DPTHead(nn.Module):
         out = self._add_pos(out, image_hw)
         return s.output_conv2(out)  # [N, output_dim, H, W]
 
-    def forward(self, taps: Sequence[torch.Tensor], *, grid: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, taps: Sequence[torch.Tensor], *, grid: tuple[int, int]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Decode four taps of patch tokens.
 
         Args:
@@ -216,7 +220,9 @@ class DPTHead(nn.Module):
         if dims and dims["P"] != h * w:
             raise ValueError(f"DPTHead: taps have P={dims['P']} tokens, the grid {h}x{w} needs {h * w}")
         if dims and dims["C"] != self.config.dim_in:
-            raise ValueError(f"DPTHead: taps have width {dims['C']}, the head expects dim_in={self.config.dim_in}")
+            raise ValueError(
+                f"DPTHead: taps have width {dims['C']}, the head expects dim_in={self.config.dim_in}"
+            )
         B, S = taps[0].shape[:2]
         chunk = self.config.frames_chunk_size or S
         raw = []

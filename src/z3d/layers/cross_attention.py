@@ -43,10 +43,10 @@ class CrossAttention(nn.Module):
         width: query/output width ``D``.
         context_dim: width of the context tokens (defaults to ``width``).
         num_heads: number of heads; ``width`` must be divisible by it.
-        qk_norm: RMS-normalise queries and keys per head (SD3's stabiliser for large widths
-            in mixed precision).
+        qk_norm: per-head LayerNorm on queries and keys (as ``z3d.layers.attention``; SD3's
+            stabiliser for large widths in mixed precision).
         qkv_bias: biases on the query/key/value projections.
-        norm_eps: epsilon of the QK RMSNorm.
+        norm_eps: epsilon of the QK norm.
 
     Shapes:
         x ``[B, N, D]``, context ``[B, M, C_ctx]`` -> ``[B, N, D]``.
@@ -71,8 +71,8 @@ class CrossAttention(nn.Module):
         self.to_q = nn.Linear(width, width, bias=qkv_bias)
         self.to_kv = nn.Linear(context_dim, 2 * width, bias=qkv_bias)
         self.proj = nn.Linear(width, width)
-        self.q_norm = nn.RMSNorm(self.head_dim, eps=norm_eps) if qk_norm else nn.Identity()
-        self.k_norm = nn.RMSNorm(self.head_dim, eps=norm_eps) if qk_norm else nn.Identity()
+        self.q_norm = nn.LayerNorm(self.head_dim, eps=norm_eps) if qk_norm else nn.Identity()
+        self.k_norm = nn.LayerNorm(self.head_dim, eps=norm_eps) if qk_norm else nn.Identity()
 
     def project_context(self, context: torch.Tensor) -> CrossAttentionKV:
         """Project context tokens to per-head keys and values (the cacheable part).

@@ -16,7 +16,9 @@ class Mlp(nn.Module):
         bias: whether both linears carry a bias.
     """
 
-    def __init__(self, in_features: int, hidden_features: int, out_features: int | None = None, *, bias: bool = True):
+    def __init__(
+        self, in_features: int, hidden_features: int, out_features: int | None = None, *, bias: bool = True
+    ):
         super().__init__()
         self.fc1 = nn.Linear(in_features, hidden_features, bias=bias)
         self.act = nn.GELU()  # exact erf GELU, as VGGT / DINOv2

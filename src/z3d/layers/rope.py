@@ -50,7 +50,9 @@ class RotaryEmbedding2D(nn.Module):
         angles = torch.cat([angles, angles], dim=-1).to(dtype)  # [max_pos, half_dim]
         return angles.cos(), angles.sin()
 
-    def _rotate_1d(self, x: torch.Tensor, pos: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    def _rotate_1d(
+        self, x: torch.Tensor, pos: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor
+    ) -> torch.Tensor:
         cos_p = nn.functional.embedding(pos, cos)[:, None]  # [B, 1, N, half_dim]
         sin_p = nn.functional.embedding(pos, sin)[:, None]
         return x * cos_p + _rotate_half(x) * sin_p

@@ -26,7 +26,9 @@ def _coerce(value: Any, annotation: Any, where: str) -> Any:
     args = typing.get_args(annotation)
     if dataclasses.is_dataclass(annotation):
         if not isinstance(value, dict):
-            raise ValueError(f"{where}: expected an object for {annotation.__name__}, got {type(value).__name__}")
+            raise ValueError(
+                f"{where}: expected an object for {annotation.__name__}, got {type(value).__name__}"
+            )
         return config_from_dict(annotation, value, where=where)
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
@@ -46,7 +48,9 @@ def _coerce(value: Any, annotation: Any, where: str) -> Any:
             return tuple(_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
         if args and len(args) != len(value):
             raise ValueError(f"{where}: expected {len(args)} items, got {len(value)}")
-        return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args or [Any] * len(value))))
+        return tuple(
+            _coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args or [Any] * len(value)))
+        )
     if origin is typing.Literal:
         if value not in args:
             raise ValueError(f"{where}: {value!r} is not one of {args}")

@@ -71,11 +71,15 @@ def check_shapes(**specs: tuple[torch.Tensor | None, str] | str) -> dict[str, in
                 raise ValueError(f"{field}: expected at least {len(dims)} dims ({spec!r}), got shape {shape}")
             shape = shape[len(shape) - len(dims) :]
         elif len(shape) != len(dims):
-            raise ValueError(f"{field}: expected {len(dims)} dims ({spec!r}), got shape {tuple(tensor.shape)}")
+            raise ValueError(
+                f"{field}: expected {len(dims)} dims ({spec!r}), got shape {tuple(tensor.shape)}"
+            )
         for name, size in zip(dims, shape):
             if name.isdigit():
                 if int(name) != size:
-                    raise ValueError(f"{field}: expected size {name} for a dim of {spec!r}, got {tuple(tensor.shape)}")
+                    raise ValueError(
+                        f"{field}: expected size {name} for a dim of {spec!r}, got {tuple(tensor.shape)}"
+                    )
             elif name == "_":
                 continue
             elif name in bound and bound[name] != size:
