@@ -33,6 +33,11 @@ def _open_rgb(path: str | Path) -> Image.Image:
         img.load()
     except Exception as err:
         raise ValueError(f"{path}: cannot read image ({type(err).__name__}: {err})") from err
+    return _as_rgb(img)
+
+
+def _as_rgb(img: Image.Image) -> Image.Image:
+    """RGB, with RGBA composited onto an opaque white background first."""
     if img.mode == "RGBA":
         background = Image.new("RGBA", img.size, (255, 255, 255, 255))
         img = Image.alpha_composite(background, img)
@@ -99,12 +104,7 @@ def preprocess_images(
         )
     tensors = []
     for item in images:
-        img = item.convert("RGB") if isinstance(item, Image.Image) and item.mode != "RGBA" else item
-        if not isinstance(img, Image.Image):
-            img = _open_rgb(img)
-        elif img.mode == "RGBA":
-            background = Image.new("RGBA", img.size, (255, 255, 255, 255))
-            img = Image.alpha_composite(background, img).convert("RGB")
+        img = _as_rgb(item) if isinstance(item, Image.Image) else _open_rgb(item)
         tensors.append(resize_for_vggt(img, mode=mode, target_size=target_size, patch_size=patch_size))
     max_h = max(t.shape[1] for t in tensors)
     max_w = max(t.shape[2] for t in tensors)
