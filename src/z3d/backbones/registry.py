@@ -36,8 +36,39 @@ def _vggt_toy() -> BackboneSpec:
     return BackboneSpec("vggt_toy", VGGTConfig, VGGT, vggt_toy_config)
 
 
+def _worldmirror() -> BackboneSpec:
+    from z3d.backbones import worldmirror as wm
+
+    return BackboneSpec(
+        "worldmirror",
+        wm.WorldMirrorConfig,
+        wm.WorldMirror,
+        wm.worldmirror_config,
+        remap=wm.worldmirror_remap,
+        drop_prefixes=wm.WORLDMIRROR_DROP_PREFIXES,
+    )
+
+
+def _vggt_omega() -> BackboneSpec:
+    from z3d.backbones import vggt_omega as om
+
+    return BackboneSpec(
+        "vggt_omega",
+        om.VGGTOmegaConfig,
+        om.VGGTOmega,
+        om.vggt_omega_config,
+        drop_prefixes=om.OMEGA_DROP_PREFIXES,
+    )
+
+
 # Factories, so that importing the registry imports no model code.
-BACKBONES: dict[str, Callable[[], BackboneSpec]] = {"vggt_1b": _vggt, "vggt": _vggt, "vggt_toy": _vggt_toy}
+BACKBONES: dict[str, Callable[[], BackboneSpec]] = {
+    "vggt_1b": _vggt,
+    "vggt": _vggt,
+    "vggt_toy": _vggt_toy,
+    "worldmirror": _worldmirror,
+    "vggt_omega": _vggt_omega,
+}
 
 
 def get_spec(name: str) -> BackboneSpec:

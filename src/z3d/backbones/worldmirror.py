@@ -1,0 +1,513 @@
+"""WorldMirror (HunyuanWorld-Mirror 1.0): VGGT's architecture plus multi-modal prior tokens.
+
+Facts: shared/spec/VGGT.md §10. The backbone is VGGT's aggregator (DINOv2-reg patch embed,
+alternating frame / global blocks with qk-norm and 2D RoPE) with two extra special tokens
+per frame for the priors, so the layout is ``[camera, registers (4), pose, ray, patches]``
+(``patch_start_idx`` 7). Absent priors give zero pose / ray tokens and no depth term. Only
+the DPT taps (layers 4, 11, 17, 23) are returned, and the camera head reads the last one.
+
+z3d reuses its VGGT modules; :func:`worldmirror_remap` renames the upstream keys
+(``visual_geometry_transformer.*``, ``cam_head.*``, ``pts_head.*``, ``norm_head.*``) onto
+them. The Gaussian-splatting branch (``gs_head.*``, ``gs_renderer.*``) is not built and is
+dropped explicitly on load (:data:`WORLDMIRROR_DROP_PREFIXES`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from contextlib import nullcontext
+from dataclasses import dataclass, field, replace
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from z3d.backbones.aggregator import Aggregator, AggregatorConfig, _expand_special
+from z3d.backbones.base import BackboneTokens, CameraPrediction, DepthPrediction
+from z3d.backbones.image_encoder import DinoV2Config
+from z3d.heads.camera import CameraHead, CameraHeadConfig
+from z3d.heads.dpt import DPTHead, DPTHeadConfig
+from z3d.layers.mlp import Mlp
+from z3d.layers.rope import patch_positions
+from z3d.utils.shapes import check_shapes
+
+WORLDMIRROR_DROP_PREFIXES = ("gs_head.", "gs_renderer.")
+
+# Upstream prefix -> z3d prefix, applied first match wins (more specific entries first).
+_RENAMES: tuple[tuple[str, str], ...] = (
+    ("visual_geometry_transformer.cam_token", "aggregator.camera_token"),
+    ("visual_geometry_transformer.reg_token", "aggregator.register_token"),
+    ("visual_geometry_transformer.", "aggregator."),
+    ("cam_head.refine_net.", "camera_head.trunk."),
+    ("cam_head.out_norm.", "camera_head.trunk_norm."),
+    ("cam_head.init_token", "camera_head.empty_pose_tokens"),
+    ("cam_head.param_embed.", "camera_head.embed_pose."),
+    ("cam_head.adapt_norm_gen.", "camera_head.poseLN_modulation."),
+    ("cam_head.param_predictor.", "camera_head.pose_branch."),
+    ("cam_head.", "camera_head."),
+    ("pts_head.", "point_head."),
+    ("norm_head.", "normal_head."),
+)
+
+
+# -- priors ------------------------------------------------------------------------------
+NUM_PRIOR_TOKENS = 2  # pose and ray tokens, after the registers
+_POSE_MARGIN = 0.1  # normalised camera centres span [margin, 1 - margin] on the widest axis
+_POSE_PERCENTILE_MIN_VIEWS = 10  # more views than this: robust 5-95 % range instead of min/max
+
+
+@dataclass(frozen=True)
+class WorldMirrorPriors:
+    """Optional priors for WorldMirror's prompting; any field may be None.
+
+    Attributes:
+        world_from_cam: ``[B, S, 4, 4]`` camera-to-world (OpenCV), any world frame and scale.
+        K: ``[B, S, 3, 3]`` intrinsics in pixels of the input images.
+        depth: ``[B, S, h_d, w_d]`` z-depth at any resolution (0 or non-finite = invalid).
+    """
+
+    world_from_cam: torch.Tensor | None = None
+    K: torch.Tensor | None = None
+    depth: torch.Tensor | None = None
+
+    def validate(self, *, B: int, S: int) -> None:
+        """Check shapes against the image batch and that poses are rigid (ValueError naming the field)."""
+        from z3d.geometry.cameras import validate_cam_from_world
+
+        check_shapes(
+            **{
+                "priors.world_from_cam": (self.world_from_cam, f"{B} {S} 4 4"),
+                "priors.K": (self.K, f"{B} {S} 3 3"),
+                "priors.depth": (self.depth, f"{B} {S} h_d w_d"),
+            }
+        )
+        if self.world_from_cam is not None:
+            validate_cam_from_world(self.world_from_cam, field="priors.world_from_cam")
+        if self.K is not None and not torch.isfinite(self.K).all():
+            raise ValueError("priors.K: intrinsics must be finite")
+
+
+def pose_prior(world_from_cam: torch.Tensor) -> torch.Tensor:
+    """WorldMirror's 7-d pose prompt: camera centres normalised into the unit cube + quaternion.
+
+    Per batch item the centres are centred on the middle of their range (5-95 % percentiles
+    above 10 views, else min/max), divided by the widest range / 0.8, shifted to 0.5 and
+    clamped to [0, 1], so the prompt is invariant to the world's origin and scale.
+
+    Shapes:
+        world_from_cam: B S 4 4 -> B S 7 (t_unit (3), quaternion xyzw of world_from_cam's R (4)).
+    """
+    from z3d.geometry.pose_encoding import mat_to_quat
+
+    t = world_from_cam[..., :3, 3].float()  # [B, S, 3]
+    if t.shape[1] > _POSE_PERCENTILE_MIN_VIEWS:
+        lo = torch.quantile(t, 0.05, dim=1, keepdim=True)  # [B, 1, 3]
+        hi = torch.quantile(t, 0.95, dim=1, keepdim=True)
+    else:
+        lo, hi = t.amin(dim=1, keepdim=True), t.amax(dim=1, keepdim=True)
+    scale = (hi - lo).amax(dim=-1, keepdim=True) / (1 - 2 * _POSE_MARGIN)  # [B, 1, 1]
+    t_unit = ((t - (lo + hi) / 2) / scale.clamp_min(1e-8) + 0.5).clamp(0.0, 1.0)  # one view -> 0.5
+    quat = mat_to_quat(world_from_cam[..., :3, :3].float())  # [B, S, 4]
+    return torch.cat([t_unit, quat], dim=-1)  # [B, S, 7]
+
+
+def intrinsics_prior(K: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:
+    """WorldMirror's 4-d intrinsics prompt ``(fx/W, fy/H, cx/W, cy/H)``.
+
+    Shapes:
+        K: ... 3 3 -> ... 4
+    """
+    H, W = image_hw
+    return torch.stack(
+        [K[..., 0, 0] / W, K[..., 1, 1] / H, K[..., 0, 2] / W, K[..., 1, 2] / H], dim=-1
+    ).float()
+
+
+def normalize_depth_prior(depth: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:
+    """Resize a depth prior to the images (bilinear) and map each frame to [0, 1].
+
+    Each frame is normalised by the 1st and 99th percentiles of its positive values and
+    clamped; invalid pixels (0 or non-finite) end at 0, and a frame without valid pixels is
+    all zeros. The result is invariant to the depth's scale.
+
+    Shapes:
+        depth: B S h_d w_d -> B S H W
+    """
+    B, S = depth.shape[:2]
+    d = depth.float()
+    d = torch.where(torch.isfinite(d) & (d > 0), d, torch.zeros_like(d))
+    if tuple(d.shape[-2:]) != tuple(image_hw):
+        d = F.interpolate(
+            d.reshape(B * S, 1, *d.shape[-2:]), size=image_hw, mode="bilinear", align_corners=False
+        )
+    d = d.reshape(B * S, *image_hw)  # [B*S, H, W]
+    out = torch.zeros_like(d)
+    for n in range(B * S):
+        values = d[n][d[n] > 0]
+        if values.numel() == 0:
+            continue
+        lo, hi = torch.quantile(values, torch.tensor([0.01, 0.99], device=d.device)).unbind(0)
+        out[n] = ((d[n] - lo) / (hi - lo).clamp_min(1e-8)).clamp(0.0, 1.0)
+    return out.reshape(B, S, *image_hw)
+
+
+class _ChannelsToTokens(nn.Module):
+    """``[N, C, h, w]`` -> ``[N, h*w, C]`` (row-major), a key-free step of ``depth_embed.proj``."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x.flatten(2).transpose(1, 2)  # [N, h*w, C]
+
+
+class DepthPatchEmbed(nn.Module):
+    """WorldMirror's "conv+mlp" depth embed: pixel-unshuffle by the patch size, then an MLP.
+
+    Keys: ``proj.2.fc1`` / ``proj.2.fc2`` (``proj.0`` and ``proj.1`` hold no parameters).
+
+    Args:
+        patch_size: image patch size (14).
+        hidden_features: MLP hidden width (4096 at full size).
+        embed_dim: token width.
+    """
+
+    def __init__(self, patch_size: int, *, hidden_features: int, embed_dim: int):
+        super().__init__()
+        self.proj = nn.Sequential(
+            nn.PixelUnshuffle(patch_size), _ChannelsToTokens(), Mlp(patch_size**2, hidden_features, embed_dim)
+        )
+
+    def forward(self, depth: torch.Tensor) -> torch.Tensor:
+        """Normalised depth ``[N, 1, H, W]`` -> tokens ``[N, h*w, C]``."""
+        return self.proj(depth)
+
+
+def _rename(key: str) -> str:
+    for old, new in _RENAMES:
+        if key == old or (old.endswith(".") and key.startswith(old)):
+            return new + key[len(old) :]
+    return key
+
+
+def worldmirror_remap(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Rename upstream WorldMirror keys to z3d's (keys already in z3d names pass through).
+
+    Raises:
+        ValueError: when two keys land on the same name.
+    """
+    out: dict[str, torch.Tensor] = {}
+    for key, value in state.items():
+        new = _rename(key)
+        if new in out:
+            raise ValueError(f"worldmirror_remap: both an upstream and a z3d key map to {new!r}")
+        out[new] = value
+    return out
+
+
+class WorldMirrorAggregator(Aggregator):
+    """VGGT's aggregator with WorldMirror's prior embedders and 7-token frame prefix.
+
+    Args:
+        config: the (VGGT) aggregator hyper-parameters; the prior MLPs use its width and
+            ``mlp_ratio``, the depth patches its patch size.
+    """
+
+    def __init__(self, config: AggregatorConfig):
+        super().__init__(config)
+        C = config.embed_dim
+        self.pose_embed = nn.Sequential(nn.Linear(7, C), nn.SiLU(), nn.Linear(C, C))
+        self.ray_embed = nn.Sequential(nn.Linear(4, C), nn.SiLU(), nn.Linear(C, C))
+        self.depth_embed = DepthPatchEmbed(
+            config.image_encoder.patch_size, hidden_features=int(config.mlp_ratio * C), embed_dim=C
+        )
+
+    @property
+    def patch_start_idx(self) -> int:
+        """camera + registers + pose + ray tokens before the patches (7 at full size)."""
+        return self.config.patch_start_idx + NUM_PRIOR_TOKENS
+
+    def prior_tokens(
+        self, priors: WorldMirrorPriors | None, B: int, S: int, H: int, W: int, *, like: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """The pose and ray tokens ``[B*S, 1, C]`` and the depth term ``[B*S, h*w, C]`` (or None).
+
+        A prior that is not given contributes zeros (pose / ray) or nothing (depth).
+        """
+        priors = priors or WorldMirrorPriors()
+        zeros = like.new_zeros(B * S, 1, like.shape[-1])
+        pose = ray = zeros
+        if priors.world_from_cam is not None:
+            pose = self.pose_embed(pose_prior(priors.world_from_cam).to(like.dtype)).reshape(B * S, 1, -1)
+        if priors.K is not None:
+            ray = self.ray_embed(intrinsics_prior(priors.K, (H, W)).to(like.dtype)).reshape(B * S, 1, -1)
+        depth = None
+        if priors.depth is not None:
+            normed = normalize_depth_prior(priors.depth, (H, W)).to(like.dtype)  # [B, S, H, W]
+            depth = self.depth_embed(normed.reshape(B * S, 1, H, W))  # [B*S, h*w, C]
+        return pose, ray, depth
+
+    def forward(
+        self,
+        images: torch.Tensor,
+        *,
+        priors: WorldMirrorPriors | None = None,
+        layers: Sequence[int] | None = None,
+    ) -> list[torch.Tensor]:
+        """Aggregate a batch of image sequences, optionally with priors.
+
+        Args:
+            images: RGB in [0, 1]; H and W multiples of the patch size.
+            priors: camera / intrinsics / depth priors (any subset, or None).
+            layers: which layers to return (all when None); the others are not kept.
+
+        Returns:
+            One ``[B, S, 7 + h*w, 2C]`` tensor per requested layer, in order.
+
+        Shapes:
+            images: B S 3 H W
+        """
+        check_shapes(images=(images, "B S 3 H W"))
+        B, S, _, H, W = images.shape
+        ps = self.config.image_encoder.patch_size
+        if H % ps or W % ps:
+            raise ValueError(
+                f"images: H={H}, W={W} must be multiples of the patch size {ps} (preprocess first)"
+            )
+        if priors is not None:
+            priors.validate(B=B, S=S)
+        depth_total = self.config.depth
+        wanted = list(range(depth_total)) if layers is None else list(layers)
+        bad = [i for i in wanted if not 0 <= i < depth_total]
+        if bad or not wanted:
+            raise ValueError(
+                f"WorldMirrorAggregator: layers {wanted} must be non-empty, in 0..{depth_total - 1}"
+            )
+        h, w = H // ps, W // ps
+        patches = self.patch_embed(self.normalize(images).reshape(B * S, 3, H, W))  # [B*S, h*w, C]
+        pose, ray, depth = self.prior_tokens(priors, B, S, H, W, like=patches)
+        if depth is not None:
+            patches = patches + depth  # the depth prior is added to the image patch tokens
+        camera = _expand_special(self.camera_token, B, S)  # [B*S, 1, C]
+        registers = _expand_special(self.register_token, B, S)  # [B*S, R, C]
+        tokens = torch.cat([camera, registers, pose, ray, patches], dim=1)  # [B*S, P', C]
+        P, C = tokens.shape[1:]
+        pos = None
+        if self.rope is not None:
+            pos = patch_positions(B * S, h, w, num_special=self.patch_start_idx, device=images.device)
+        cached: dict[int, torch.Tensor] = {}
+        for i in range(max(wanted) + 1):
+            frame = self.frame_blocks[i](tokens.reshape(B * S, P, C), pos=pos)  # [B*S, P', C]
+            pos_global = None if pos is None else pos.reshape(B, S * P, 2)
+            tokens = self.global_blocks[i](frame.reshape(B, S * P, C), pos=pos_global)  # [B, S*P', C]
+            if i in wanted:  # frame part first, then global: [B, S, P', 2C]
+                cached[i] = torch.cat([frame.reshape(B, S, P, C), tokens.reshape(B, S, P, C)], dim=-1)
+        return [cached[i] for i in wanted]
+
+
+def _default_point_head() -> DPTHeadConfig:
+    return DPTHeadConfig(output_dim=4, activation="inv_log")
+
+
+def _default_normal_head() -> DPTHeadConfig:
+    return DPTHeadConfig(output_dim=4, activation="norm")
+
+
+@dataclass(frozen=True, kw_only=True)
+class WorldMirrorConfig:
+    """The WorldMirror model without its Gaussian-splatting branch (defaults: WorldMirror 1.0).
+
+    Attributes:
+        aggregator: VGGT's trunk settings (``aa_block_size`` must be 1).
+        out_indices: the layers the backbone returns and the DPT heads read (the "taps").
+        target_tap: position in ``out_indices`` of the tap Z3D diffuses (layer 17).
+        depth_head / point_head / normal_head / camera_head: None leaves that head out.
+    """
+
+    aggregator: AggregatorConfig = AggregatorConfig()
+    out_indices: tuple[int, ...] = (4, 11, 17, 23)
+    target_tap: int = 2
+    depth_head: DPTHeadConfig | None = DPTHeadConfig()
+    point_head: DPTHeadConfig | None = field(default_factory=_default_point_head)
+    normal_head: DPTHeadConfig | None = field(default_factory=_default_normal_head)
+    camera_head: CameraHeadConfig | None = CameraHeadConfig()
+
+    def __post_init__(self) -> None:
+        agg, taps, where = self.aggregator, self.out_indices, "WorldMirrorConfig"
+        if agg.aa_block_size != 1:
+            raise ValueError(f"{where}.aggregator.aa_block_size {agg.aa_block_size} must be 1")
+        if not taps or list(taps) != sorted(set(taps)) or taps[0] < 0 or taps[-1] >= agg.depth:
+            raise ValueError(f"{where}.out_indices {taps} must be increasing layers in 0..{agg.depth - 1}")
+        if not 0 <= self.target_tap < len(taps):
+            raise ValueError(f"{where}.target_tap {self.target_tap} is not a position in out_indices")
+        want = (agg.token_dim, agg.image_encoder.patch_size, len(taps))
+        for name in ("depth_head", "point_head", "normal_head"):
+            head = getattr(self, name)
+            got = None if head is None else (head.dim_in, head.patch_size, len(head.out_channels))
+            if got is not None and got != want:
+                raise ValueError(
+                    f"{where}.{name}: (dim_in, patch_size, #out_channels) is {got}, expected {want}"
+                )
+        if self.camera_head is not None and self.camera_head.dim_in != agg.token_dim:
+            raise ValueError(
+                f"{where}.camera_head.dim_in {self.camera_head.dim_in} != token_dim {agg.token_dim}"
+            )
+
+
+@dataclass(frozen=True)
+class WorldMirrorOutput:
+    """Everything ``WorldMirror.forward`` predicts; heads left out give None.
+
+    Shapes: pose_enc B S 9; pose_enc_list L B S 9; depth, depth_conf B S H W;
+    world_points, normals B S H W 3; world_points_conf, normals_conf B S H W.
+    """
+
+    tokens: BackboneTokens
+    pose_enc: torch.Tensor | None
+    pose_enc_list: tuple[torch.Tensor, ...] | None
+    depth: torch.Tensor | None
+    depth_conf: torch.Tensor | None
+    world_points: torch.Tensor | None
+    world_points_conf: torch.Tensor | None
+    normals: torch.Tensor | None
+    normals_conf: torch.Tensor | None
+
+
+class WorldMirror(nn.Module):
+    """WorldMirror, our implementation; implements :class:`z3d.backbones.base.TokenBackbone`.
+
+    Args:
+        config: the model configuration.
+    """
+
+    def __init__(self, config: WorldMirrorConfig):
+        super().__init__()
+        self.config = config
+        self.aggregator = WorldMirrorAggregator(config.aggregator)
+        self.camera_head = CameraHead(config.camera_head) if config.camera_head else None
+        self.depth_head = DPTHead(config.depth_head) if config.depth_head else None
+        self.point_head = DPTHead(config.point_head) if config.point_head else None
+        self.normal_head = DPTHead(config.normal_head) if config.normal_head else None
+
+    # -- TokenBackbone ---------------------------------------------------------------
+    @property
+    def tap_layers(self) -> tuple[int, ...]:
+        return tuple(self.config.out_indices)
+
+    @property
+    def target_tap(self) -> int:
+        return self.config.target_tap
+
+    @property
+    def token_dim(self) -> int:
+        return self.config.aggregator.token_dim
+
+    @property
+    def patch_size(self) -> int:
+        return self.config.aggregator.image_encoder.patch_size
+
+    @property
+    def patch_start_idx(self) -> int:
+        return self.aggregator.patch_start_idx
+
+    def encode(
+        self,
+        images: torch.Tensor,
+        *,
+        return_all_layers: bool = False,
+        priors: WorldMirrorPriors | None = None,
+    ) -> BackboneTokens:
+        """Images ``[B, S, 3, H, W]`` in [0, 1] (and optional priors) -> tokens at the DPT taps.
+
+        ``special_tokens`` come from the last tap, as upstream's camera head reads the last
+        returned layer.
+        """
+        all_idx = list(range(self.config.aggregator.depth))
+        wanted = all_idx if return_all_layers else list(self.tap_layers)
+        layers = dict(zip(wanted, self.aggregator(images, priors=priors, layers=wanted)))
+        H, W = images.shape[-2:]
+        ps = self.patch_size
+        taps = tuple(layers[i] for i in self.tap_layers)
+        return BackboneTokens(
+            taps=taps,
+            tap_layers=self.tap_layers,
+            patch_start_idx=self.patch_start_idx,
+            grid=(H // ps, W // ps),
+            image_size=(H, W),
+            special_tokens=taps[-1][:, :, : self.patch_start_idx],
+            all_layers=tuple(layers[i] for i in all_idx) if return_all_layers else None,
+        )
+
+    def decode_depth(self, patch_taps: Sequence[torch.Tensor], *, grid: tuple[int, int]) -> DepthPrediction:
+        """Depth and confidence ``[B, S, H, W]`` from patch tokens at every tap (fp32 head)."""
+        if self.depth_head is None:
+            raise ValueError("WorldMirror.decode_depth: this model was built without a depth head")
+        depth, conf = self.depth_head([t.float() for t in patch_taps], grid=grid)
+        return DepthPrediction(depth=depth[..., 0], conf=conf)
+
+    def predict_cameras(self, tokens: BackboneTokens) -> CameraPrediction:
+        """Cameras of every frame from the last tap's camera token."""
+        from z3d.geometry.cameras import to_homogeneous
+        from z3d.geometry.pose_encoding import pose_encoding_to_extri_intri
+
+        if self.camera_head is None:
+            raise ValueError("WorldMirror.predict_cameras: this model was built without a camera head")
+        pose_enc = self.camera_head(tokens.special_tokens[:, :, 0].float())[-1]  # [B, S, 9]
+        cam_from_world, K = pose_encoding_to_extri_intri(pose_enc, tokens.image_size)
+        return CameraPrediction(pose_enc=pose_enc, cam_from_world=to_homogeneous(cam_from_world), K=K)
+
+    # -- full forward ------------------------------------------------------------------
+    def forward(self, images: torch.Tensor, *, priors: WorldMirrorPriors | None = None) -> WorldMirrorOutput:
+        """Run every head on ``images`` (``[B, S, 3, H, W]`` or ``[S, 3, H, W]``, RGB in [0, 1])."""
+        if images.dim() == 4:
+            images = images.unsqueeze(0)
+        check_shapes(images=(images, "B S 3 H W"))
+        tokens = self.encode(images, priors=priors)
+        patch_taps = [t.float() for t in tokens.patch_taps()]  # heads run in fp32
+        pose_enc_list = None
+        if self.camera_head is not None:
+            pose_enc_list = tuple(self.camera_head(tokens.special_tokens[:, :, 0].float()))
+
+        def run(head: DPTHead | None) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+            return head(patch_taps, grid=tokens.grid) if head is not None else (None, None)
+
+        depth, depth_conf = run(self.depth_head)
+        points, points_conf = run(self.point_head)
+        normals, normals_conf = run(self.normal_head)
+        return WorldMirrorOutput(
+            tokens=tokens,
+            pose_enc=pose_enc_list[-1] if pose_enc_list else None,
+            pose_enc_list=pose_enc_list,
+            depth=depth[..., 0] if depth is not None else None,
+            depth_conf=depth_conf,
+            world_points=points,
+            world_points_conf=points_conf,
+            normals=normals,
+            normals_conf=normals_conf,
+        )
+
+
+# -- presets -------------------------------------------------------------------------------
+def worldmirror_config() -> WorldMirrorConfig:
+    """WorldMirror 1.0 (1544 checkpoint keys; 1477 without the GS branch z3d leaves out)."""
+    return WorldMirrorConfig()
+
+
+def worldmirror(*, device: torch.device | str | None = None) -> WorldMirror:
+    """The full-size WorldMirror; under ``device="meta"`` it allocates nothing."""
+    with torch.device(device) if device is not None else nullcontext():
+        return WorldMirror(worldmirror_config())
+
+
+def worldmirror_tiny_config(*, embed_dim: int = 32, depth: int = 4, num_heads: int = 2) -> WorldMirrorConfig:
+    """A tiny WorldMirror for tests (28-56 px inputs): same code path, four taps."""
+    encoder = DinoV2Config(img_size=28, embed_dim=embed_dim, depth=1, num_heads=num_heads)
+    agg = AggregatorConfig(embed_dim=embed_dim, depth=depth, num_heads=num_heads, image_encoder=encoder)
+    dim = agg.token_dim
+    taps = tuple(round(depth * f) - 1 for f in (5 / 24, 12 / 24, 18 / 24, 1.0))
+    dpt = DPTHeadConfig(dim_in=dim, features=16, out_channels=(8, 16, 32, 32))
+    return WorldMirrorConfig(
+        aggregator=agg,
+        out_indices=taps,
+        depth_head=dpt,
+        point_head=replace(dpt, output_dim=4, activation="inv_log"),
+        normal_head=replace(dpt, output_dim=4, activation="norm"),
+        camera_head=CameraHeadConfig(dim_in=dim, trunk_depth=1, num_heads=num_heads),
+    )
