@@ -1,0 +1,257 @@
+"""The one training loop (HF accelerate): same script on a CPU, a GPU, or many nodes.
+
+A model family plugs in through :class:`TrainTask`; the loop owns the optimiser, LR
+schedule, EMA, gradient accumulation, mixed precision, logging, validation, atomic
+checkpoints and exact resumption (see ``sampler.py`` for why the data order and the noise
+do not depend on the number of processes).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Protocol
+
+import torch
+from torch import nn
+from torch.utils.data import DataLoader, Dataset
+
+from z3d.train.ema import EMA
+from z3d.train.optim import OptimConfig, build_optimizer
+from z3d.train.sampler import PositionedDataset, StreamSampler
+from z3d.utils.runtime import bf16_supported
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainConfig:
+    """Loop settings. Effective batch = ``batch_size`` x processes x ``grad_accum``."""
+
+    steps: int = 1000
+    batch_size: int = 8
+    grad_accum: int = 1
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    ema_decay: float = 0.9995
+    mixed_precision: Literal["auto", "no", "bf16"] = "auto"
+    log_every: int = 10
+    val_every: int = 200
+    val_batches: int = 4
+    ckpt_every: int = 500
+    keep_checkpoints: int = 2
+    num_workers: int = 0
+    seed: int = 0
+
+
+class TrainTask(Protocol):
+    """What a model family provides to the loop."""
+
+    def build_model(self) -> nn.Module: ...
+
+    def train_dataset(self) -> Dataset: ...
+
+    def val_dataset(self) -> Dataset | None: ...
+
+    def collate(self, items: list[tuple[Any, int]]) -> Any:
+        """Batch ``(item, stream_position)`` pairs; keep the positions: they seed the noise."""
+        ...
+
+    def loss(
+        self, model: nn.Module, batch: Any, *, seed: int
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]: ...
+
+    def export(self, model: nn.Module, directory: Path) -> None: ...
+
+
+@dataclass
+class TrainResult:
+    """Where the run wrote its outputs, and the logged training losses ``(step, loss)``."""
+
+    out_dir: Path
+    model_dir: Path
+    history: list[tuple[int, float]]
+
+
+def build_accelerator(config: TrainConfig, *, cpu: bool | None = None):
+    """The single place that creates the ``Accelerator``."""
+    from accelerate import Accelerator
+
+    device = "cpu" if cpu or not torch.cuda.is_available() else "cuda"
+    precision = config.mixed_precision
+    if precision == "auto":
+        precision = "bf16" if bf16_supported(device) else "no"
+    return Accelerator(
+        gradient_accumulation_steps=config.grad_accum, mixed_precision=precision, cpu=device == "cpu"
+    )
+
+
+def _loader(
+    task: TrainTask, dataset: Dataset, config: TrainConfig, acc, *, start: int, count: int, seed: int
+):
+    sampler = StreamSampler(
+        len(dataset),  # type: ignore[arg-type]
+        seed=seed,
+        batch_size=config.batch_size,
+        num_processes=acc.num_processes,
+        process_index=acc.process_index,
+        start_micro_step=start,
+        num_micro_steps=count,
+    )
+    return DataLoader(
+        PositionedDataset(dataset),
+        batch_size=config.batch_size,
+        sampler=sampler,
+        collate_fn=task.collate,
+        num_workers=config.num_workers,
+        persistent_workers=False,
+    )
+
+
+def _latest_checkpoint(out_dir: Path) -> Path | None:
+    ckpts = sorted((out_dir / "checkpoints").glob("step_*"))
+    return ckpts[-1] if ckpts else None
+
+
+def _save_checkpoint(acc, out_dir: Path, step: int, keep: int) -> None:
+    final = out_dir / "checkpoints" / f"step_{step:08d}"
+    tmp = final.with_name(final.name + ".tmp")
+    if acc.is_main_process:
+        shutil.rmtree(tmp, ignore_errors=True)
+    acc.wait_for_everyone()
+    acc.save_state(str(tmp))
+    acc.wait_for_everyone()
+    if acc.is_main_process:
+        os.replace(tmp, final)  # a checkpoint directory exists only once complete
+        for old in sorted((out_dir / "checkpoints").glob("step_????????"))[:-keep]:
+            shutil.rmtree(old, ignore_errors=True)
+    acc.wait_for_everyone()
+
+
+def _mean_across(acc, value: torch.Tensor) -> float:
+    return acc.gather(value.detach().float().reshape(1)).mean().item()
+
+
+def train(
+    task: TrainTask,
+    config: TrainConfig,
+    *,
+    out_dir: str | Path,
+    resume: bool = False,
+    cpu: bool | None = None,
+    on_step: Callable[[int, float], None] | None = None,
+) -> TrainResult:
+    """Train ``task`` for ``config.steps`` optimiser steps; export the EMA weights to ``out_dir/model``."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    out_dir = Path(out_dir)
+    acc = build_accelerator(config, cpu=cpu)
+    model = task.build_model()
+    optimizer, scheduler = build_optimizer(model, config.optim, total_steps=config.steps)
+    model, optimizer = acc.prepare(model, optimizer)
+    ema = EMA(acc.unwrap_model(model), decay=config.ema_decay)
+    acc.register_for_checkpointing(scheduler, ema)
+    step, history_path = 0, out_dir / "history.jsonl"
+    if resume and (ckpt := _latest_checkpoint(out_dir)) is not None:
+        acc.load_state(str(ckpt))
+        step = int(ckpt.name.split("_")[1])
+    history = (
+        [tuple(json.loads(line)) for line in history_path.read_text().splitlines()]
+        if history_path.exists()
+        else []
+    )
+    history = [(s, v) for s, v in history if s <= step]
+    writer = None
+    if acc.is_main_process:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        history_path.write_text("".join(json.dumps([s, v]) + "\n" for s, v in history))
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(out_dir / "logs"))
+    train_set, val_set = task.train_dataset(), task.val_dataset()
+    remaining = config.steps - step
+    loader = _loader(
+        task,
+        train_set,
+        config,
+        acc,
+        start=step * config.grad_accum,
+        count=remaining * config.grad_accum,
+        seed=config.seed,
+    )
+    effective = config.batch_size * acc.num_processes * config.grad_accum
+    progress = Progress(
+        TextColumn("[bold]train"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[info]}"),
+        TimeRemainingColumn(),
+        disable=not acc.is_main_process,
+    )
+    model.train()
+    with progress:
+        bar = progress.add_task("train", total=config.steps, completed=step, info="")
+        t0, micro, running = time.perf_counter(), 0, []
+        for batch in loader:
+            with acc.accumulate(model):
+                with acc.autocast():
+                    loss, _details = task.loss(model, batch, seed=config.seed)
+                acc.backward(loss)
+                if acc.sync_gradients and config.optim.grad_clip > 0:
+                    acc.clip_grad_norm_(model.parameters(), config.optim.grad_clip)
+                optimizer.step()
+                optimizer.zero_grad(set_to_none=True)
+            running.append(_mean_across(acc, loss))
+            micro += 1
+            if not acc.sync_gradients:
+                continue
+            scheduler.step()
+            ema.update(acc.unwrap_model(model))
+            step += 1
+            value = sum(running) / len(running)
+            running = []
+            if acc.is_main_process:
+                history.append((step, value))
+                with history_path.open("a") as f:
+                    f.write(json.dumps([step, value]) + "\n")
+                if step % config.log_every == 0 or step == config.steps:
+                    rate = micro * config.batch_size * acc.num_processes / (time.perf_counter() - t0)
+                    writer.add_scalar("train/loss", value, step)
+                    writer.add_scalar("train/lr", scheduler.get_last_lr()[0], step)
+                    progress.update(
+                        bar, info=f"loss {value:.4f}  {rate:.1f} samples/s  (eff. batch {effective})"
+                    )
+            if on_step is not None:
+                on_step(step, value)
+            progress.update(bar, completed=step)
+            if val_set is not None and config.val_every and step % config.val_every == 0:
+                val = evaluate(task, model, val_set, config, acc)
+                if writer is not None:
+                    writer.add_scalar("val/loss", val, step)
+            if config.ckpt_every and step % config.ckpt_every == 0 and step < config.steps:
+                _save_checkpoint(acc, out_dir, step, config.keep_checkpoints)
+    model_dir = out_dir / "model"
+    if acc.is_main_process:
+        final = copy.deepcopy(acc.unwrap_model(model)).float()
+        ema.copy_to(final)
+        task.export(final.eval(), model_dir)
+        writer.close()
+    acc.wait_for_everyone()
+    return TrainResult(out_dir=out_dir, model_dir=model_dir, history=list(history))
+
+
+@torch.no_grad()
+def evaluate(task: TrainTask, model: nn.Module, dataset: Dataset, config: TrainConfig, acc) -> float:
+    """Mean loss over the first ``val_batches`` batches of a fixed validation stream."""
+    model.eval()
+    loader = _loader(task, dataset, config, acc, start=0, count=config.val_batches, seed=config.seed + 1)
+    losses = []
+    for batch in loader:
+        with acc.autocast():
+            loss, _ = task.loss(model, batch, seed=config.seed + 1)
+        losses.append(_mean_across(acc, loss))
+    model.train()
+    return sum(losses) / max(1, len(losses))
