@@ -8,6 +8,7 @@ its output is ``concat(frame_i, global_i)`` on channels (2C).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -45,9 +46,9 @@ class AggregatorConfig:
             raise ValueError(
                 f"AggregatorConfig: image_encoder.embed_dim {self.image_encoder.embed_dim} != embed_dim {self.embed_dim}"
             )
-        if self.depth % self.aa_block_size != 0:
+        if self.aa_block_size != 1:  # every released VGGT-family model alternates single blocks
             raise ValueError(
-                f"AggregatorConfig: depth {self.depth} not divisible by aa_block_size {self.aa_block_size}"
+                f"AggregatorConfig: aa_block_size {self.aa_block_size} is not supported (only 1)"
             )
 
     @property
@@ -61,7 +62,7 @@ class AggregatorConfig:
         return 2 * self.embed_dim
 
 
-def _expand_special(token: torch.Tensor, B: int, S: int) -> torch.Tensor:
+def expand_special_tokens(token: torch.Tensor, B: int, S: int) -> torch.Tensor:
     """``[1, 2, X, C]`` -> ``[B*S, X, C]``: index 0 for each sequence's first frame, 1 for the rest."""
     first = token[:, :1].expand(B, 1, *token.shape[2:])  # [B, 1, X, C]
     others = token[:, 1:].expand(B, S - 1, *token.shape[2:])  # [B, S-1, X, C]
@@ -112,18 +113,8 @@ class Aggregator(nn.Module):
         )
         return (images - mean) / std
 
-    def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
-        """Aggregate a batch of image sequences.
-
-        Args:
-            images: RGB in [0, 1]; H and W multiples of the patch size.
-
-        Returns:
-            One tensor per layer, each ``[B, S, patch_start_idx + h*w, 2C]``.
-
-        Shapes:
-            images: B S 3 H W
-        """
+    def embed_patches(self, images: torch.Tensor) -> torch.Tensor:
+        """Validated images ``[B, S, 3, H, W]`` -> DINO patch tokens ``[B*S, h*w, C]``."""
         check_shapes(images=(images, "B S 3 H W"))
         B, S, _, H, W = images.shape
         ps = self.config.image_encoder.patch_size
@@ -131,29 +122,67 @@ class Aggregator(nn.Module):
             raise ValueError(
                 f"images: H={H}, W={W} must be multiples of the patch size {ps} (preprocess first)"
             )
-        h, w = H // ps, W // ps
-        x = self.normalize(images).reshape(B * S, 3, H, W)  # [B*S, 3, H, W]
-        patches = self.patch_embed(x)  # [B*S, h*w, C]
-        C = patches.shape[-1]
-        camera = _expand_special(self.camera_token, B, S)  # [B*S, 1, C]
-        registers = _expand_special(self.register_token, B, S)  # [B*S, R, C]
-        tokens = torch.cat([camera, registers, patches], dim=1)  # [B*S, P', C]
-        P = tokens.shape[1]
-        pos = None
+        return self.patch_embed(self.normalize(images).reshape(B * S, 3, H, W))  # [B*S, h*w, C]
+
+    def alternate(
+        self,
+        tokens: torch.Tensor,
+        *,
+        batch: tuple[int, int],
+        grid: tuple[int, int],
+        layers: Sequence[int] | None = None,
+    ) -> list[torch.Tensor]:
+        """Run the frame/global block pairs over assembled tokens ``[B*S, P', C]``.
+
+        Args:
+            tokens: special tokens then patches, per frame.
+            batch: ``(B, S)``.
+            grid: the patch grid ``(h, w)``.
+            layers: which layer outputs to keep (all when None); blocks past the last are skipped.
+
+        Returns:
+            ``concat(frame_i, global_i)`` ``[B, S, P', 2C]`` for each kept layer, in order.
+        """
+        B, S = batch
+        P, C = tokens.shape[1:]
+        wanted = list(range(self.config.depth)) if layers is None else list(layers)
+        if not wanted or any(not 0 <= i < self.config.depth for i in wanted):
+            raise ValueError(
+                f"Aggregator: layers {wanted} must be non-empty and lie in 0..{self.config.depth - 1}"
+            )
+        pos = pos_global = None
         if self.rope is not None:
-            pos = patch_positions(B * S, h, w, num_special=self.config.patch_start_idx, device=images.device)
-        outputs: list[torch.Tensor] = []
-        bs = self.config.aa_block_size
-        for start in range(0, self.config.depth, bs):
-            frame_out, global_out = [], []
-            tokens = tokens.reshape(B * S, P, C)  # frame attention: each frame alone
-            for block in self.frame_blocks[start : start + bs]:
-                tokens = block(tokens, pos=pos)
-                frame_out.append(tokens.reshape(B, S, P, C))
-            tokens = tokens.reshape(B, S * P, C)  # global attention: all frames jointly
-            pos_global = None if pos is None else pos.reshape(B, S * P, 2)
-            for block in self.global_blocks[start : start + bs]:
-                tokens = block(tokens, pos=pos_global)
-                global_out.append(tokens.reshape(B, S, P, C))
-            outputs.extend(torch.cat([f, g], dim=-1) for f, g in zip(frame_out, global_out))  # [B, S, P', 2C]
-        return outputs
+            pos = patch_positions(B * S, *grid, num_special=P - grid[0] * grid[1], device=tokens.device)
+            pos_global = pos.reshape(B, S * P, 2)  # global attention reuses the per-frame positions
+        outputs: dict[int, torch.Tensor] = {}
+        for i in range(max(wanted) + 1):
+            frame = self.frame_blocks[i](
+                tokens.reshape(B * S, P, C), pos=pos
+            )  # [B*S, P', C] each frame alone
+            tokens = self.global_blocks[i](frame.reshape(B, S * P, C), pos=pos_global)  # [B, S*P', C] jointly
+            if i in wanted:
+                outputs[i] = torch.cat(
+                    [frame.reshape(B, S, P, C), tokens.reshape(B, S, P, C)], dim=-1
+                )  # [B, S, P', 2C]
+        return [outputs[i] for i in wanted]
+
+    def forward(self, images: torch.Tensor, *, layers: Sequence[int] | None = None) -> list[torch.Tensor]:
+        """Aggregate a batch of image sequences.
+
+        Args:
+            images: RGB in [0, 1]; H and W multiples of the patch size.
+            layers: which layers to return (all when None).
+
+        Returns:
+            One tensor per layer, each ``[B, S, patch_start_idx + h*w, 2C]``.
+
+        Shapes:
+            images: B S 3 H W
+        """
+        patches = self.embed_patches(images)  # [B*S, h*w, C]
+        B, S, _, H, W = images.shape
+        ps = self.config.image_encoder.patch_size
+        camera = expand_special_tokens(self.camera_token, B, S)  # [B*S, 1, C]
+        registers = expand_special_tokens(self.register_token, B, S)  # [B*S, R, C]
+        tokens = torch.cat([camera, registers, patches], dim=1)  # [B*S, P', C]
+        return self.alternate(tokens, batch=(B, S), grid=(H // ps, W // ps), layers=layers)

@@ -20,7 +20,7 @@ from torch import nn
 
 from z3d.backbones.image_encoder import PatchEmbed
 from z3d.layers.block import Block
-from z3d.layers.rope import _rotate_half
+from z3d.layers.rope import rotate_half
 
 
 class AxialRotaryEmbedding(nn.Module):
@@ -91,7 +91,7 @@ class TableRotary(nn.Module):
                 f"TableRotary: table {tuple(table.shape)} does not match tokens {tuple(x.shape)} (want [2, N, d])"
             )
         cos, sin = table.to(x.dtype).unbind(0)  # [N, d] each
-        return x * cos + _rotate_half(x) * sin
+        return x * cos + rotate_half(x) * sin
 
 
 @dataclass(frozen=True, kw_only=True)

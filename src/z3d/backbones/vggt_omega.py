@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from z3d.backbones.aggregator import IMAGENET_MEAN, IMAGENET_STD, _expand_special
+from z3d.backbones.aggregator import IMAGENET_MEAN, IMAGENET_STD, expand_special_tokens
 from z3d.backbones.base import BackboneTokens, CameraPrediction, DepthPrediction
 from z3d.backbones.dinov3 import AxialRotaryEmbedding, DinoV3, DinoV3Config, TableRotary
 from z3d.heads.camera_omega import OmegaCameraHead, OmegaCameraHeadConfig
@@ -170,8 +170,8 @@ class OmegaAggregator(nn.Module):
         h, w = H // ps, W // ps
         x = self.normalize(images).reshape(B * S, 3, H, W)  # [B*S, 3, H, W]
         patches = self.patch_embed(x)  # [B*S, h*w, C]
-        camera = _expand_special(self.camera_token, B, S)  # [B*S, 1, C]
-        registers = _expand_special(self.register_token, B, S)  # [B*S, 16, C]
+        camera = expand_special_tokens(self.camera_token, B, S)  # [B*S, 1, C]
+        registers = expand_special_tokens(self.register_token, B, S)  # [B*S, 16, C]
         tokens = torch.cat([camera, registers, patches], dim=1)  # [B*S, P', C]
         P, C = tokens.shape[1:]
         table = self.rope_embed.tables(h, w, num_prefix=self.config.patch_start_idx)  # [2, P', d]

@@ -22,13 +22,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from z3d.backbones.aggregator import Aggregator, AggregatorConfig, _expand_special
+from z3d.backbones.aggregator import Aggregator, AggregatorConfig, expand_special_tokens
 from z3d.backbones.base import BackboneTokens, CameraPrediction, DepthPrediction
 from z3d.backbones.image_encoder import DinoV2Config
 from z3d.heads.camera import CameraHead, CameraHeadConfig
 from z3d.heads.dpt import DPTHead, DPTHeadConfig
 from z3d.layers.mlp import Mlp
-from z3d.layers.rope import patch_positions
 from z3d.utils.shapes import check_shapes
 
 WORLDMIRROR_DROP_PREFIXES = ("gs_head.", "gs_renderer.")
@@ -264,42 +263,19 @@ class WorldMirrorAggregator(Aggregator):
         Shapes:
             images: B S 3 H W
         """
-        check_shapes(images=(images, "B S 3 H W"))
+        patches = self.embed_patches(images)  # [B*S, h*w, C]
         B, S, _, H, W = images.shape
         ps = self.config.image_encoder.patch_size
-        if H % ps or W % ps:
-            raise ValueError(
-                f"images: H={H}, W={W} must be multiples of the patch size {ps} (preprocess first)"
-            )
+        h, w = H // ps, W // ps
         if priors is not None:
             priors.validate(B=B, S=S)
-        depth_total = self.config.depth
-        wanted = list(range(depth_total)) if layers is None else list(layers)
-        bad = [i for i in wanted if not 0 <= i < depth_total]
-        if bad or not wanted:
-            raise ValueError(
-                f"WorldMirrorAggregator: layers {wanted} must be non-empty, in 0..{depth_total - 1}"
-            )
-        h, w = H // ps, W // ps
-        patches = self.patch_embed(self.normalize(images).reshape(B * S, 3, H, W))  # [B*S, h*w, C]
         pose, ray, depth = self.prior_tokens(priors, B, S, H, W, like=patches)
         if depth is not None:
             patches = patches + depth  # the depth prior is added to the image patch tokens
-        camera = _expand_special(self.camera_token, B, S)  # [B*S, 1, C]
-        registers = _expand_special(self.register_token, B, S)  # [B*S, R, C]
+        camera = expand_special_tokens(self.camera_token, B, S)  # [B*S, 1, C]
+        registers = expand_special_tokens(self.register_token, B, S)  # [B*S, R, C]
         tokens = torch.cat([camera, registers, pose, ray, patches], dim=1)  # [B*S, P', C]
-        P, C = tokens.shape[1:]
-        pos = None
-        if self.rope is not None:
-            pos = patch_positions(B * S, h, w, num_special=self.patch_start_idx, device=images.device)
-        cached: dict[int, torch.Tensor] = {}
-        for i in range(max(wanted) + 1):
-            frame = self.frame_blocks[i](tokens.reshape(B * S, P, C), pos=pos)  # [B*S, P', C]
-            pos_global = None if pos is None else pos.reshape(B, S * P, 2)
-            tokens = self.global_blocks[i](frame.reshape(B, S * P, C), pos=pos_global)  # [B, S*P', C]
-            if i in wanted:  # frame part first, then global: [B, S, P', 2C]
-                cached[i] = torch.cat([frame.reshape(B, S, P, C), tokens.reshape(B, S, P, C)], dim=-1)
-        return [cached[i] for i in wanted]
+        return self.alternate(tokens, batch=(B, S), grid=(h, w), layers=layers)
 
 
 def _default_point_head() -> DPTHeadConfig:

@@ -27,7 +27,7 @@ def patch_positions(num_frames: int, h: int, w: int, *, num_special: int, device
     return pos.unsqueeze(0).expand(num_frames, -1, -1)
 
 
-def _rotate_half(x: torch.Tensor) -> torch.Tensor:
+def rotate_half(x: torch.Tensor) -> torch.Tensor:
     half = x.shape[-1] // 2
     return torch.cat([-x[..., half:], x[..., :half]], dim=-1)
 
@@ -55,7 +55,7 @@ class RotaryEmbedding2D(nn.Module):
     ) -> torch.Tensor:
         cos_p = nn.functional.embedding(pos, cos)[:, None]  # [B, 1, N, half_dim]
         sin_p = nn.functional.embedding(pos, sin)[:, None]
-        return x * cos_p + _rotate_half(x) * sin_p
+        return x * cos_p + rotate_half(x) * sin_p
 
     def forward(self, x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
         """Rotate ``x`` [B, heads, N, head_dim] by positions ``pos`` [B, N, 2] (row, col)."""
