@@ -29,7 +29,7 @@ def _img(h: int, w: int, mode: str = "RGB", seed: int = 0) -> Image.Image:
 def test_sizes(h, w, mode, expected):
     out = preprocess_images([_img(h, w)], mode=mode)
     assert out.shape == (1, 3, *expected)
-    assert out.dtype == torch.float32 and 0.0 <= out.min() and out.max() <= 1.0
+    assert out.dtype == torch.float32 and out.min() >= 0.0 and out.max() <= 1.0
 
 
 def test_round_half_to_even():

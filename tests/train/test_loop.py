@@ -113,9 +113,10 @@ def test_two_processes_match_one(tmp_path):
             cmd, check=True, capture_output=True, text=True, timeout=300, cwd=script.parent, env=env
         )
         (tmp_path / f"{name}_stdout.txt").write_text(proc.stdout + proc.stderr)
-    read = lambda d: [
-        json.loads(line)[1] for line in (tmp_path / d / "history.jsonl").read_text().splitlines()
-    ]  # noqa: E731
+
+    def read(d: str) -> list[float]:
+        return [json.loads(line)[1] for line in (tmp_path / d / "history.jsonl").read_text().splitlines()]
+
     assert len(read("one")) == 6
     assert "eff. batch 4" in (tmp_path / "two_stdout.txt").read_text()  # really two processes
     torch.testing.assert_close(torch.tensor(read("two")), torch.tensor(read("one")), rtol=1e-4, atol=1e-5)
