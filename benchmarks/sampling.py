@@ -1,0 +1,363 @@
+"""Sampling speed of the Z3D denoiser, with and without the cross-attention cache.
+
+For a tiny config and a VGGT-1B-shaped config (width 2048, 37x37 patch grid, 4 source taps)
+with reduced depth, prints the sampling time per target view with the cache (source
+keys/values projected once per sample) and without it (projected in every step), in fp32
+and bf16 autocast, the achieved GFLOP/s from an analytic FLOP count of the forward pass, and
+the dense-matmul GFLOP/s of the same dtype measured in the same run (what the machine can do).
+
+On a CPU the VGGT-shaped case has 1 block and runs 2 steps; its 50-step and full-depth
+(12-block) numbers are extrapolations from the measured per-step time, labelled as such. On
+a GPU the VGGT-shaped cases (1 -> 1 and 2 -> 4) run the full 12 blocks for 50 steps.
+Cached and uncached runs are interleaved and the fastest of a few is kept (one run each for
+the CPU VGGT case); on a shared machine compare the achieved GFLOP/s with the matmul
+GFLOP/s measured between the same runs.
+
+    python benchmarks/sampling.py                  # CPU: tiny + VGGT-shaped 1 block, fp32 + bf16
+    python benchmarks/sampling.py --device cuda    # GPU: full depth, 50 steps, flash attention in bf16
+    python benchmarks/sampling.py --cases tiny --dtypes fp32 --json out.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+
+import torch
+
+from z3d.diffusion.dit import DiT, DiTConfig, dit_tiny, dit_vggt_1b
+from z3d.diffusion.sampling import sample_tokens
+from z3d.diffusion.schedules import FlowMatchingConfig
+
+DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
+
+
+@dataclass(frozen=True, kw_only=True)
+class Case:
+    """One benchmark shape: a denoiser config and a sampling problem."""
+
+    name: str
+    config: DiTConfig
+    num_sources: int
+    num_targets: int
+    grid: tuple[int, int]
+    num_steps: int
+    full_depth: int  # depth the per-step time is extrapolated to
+    repeats: int = 1  # timed runs; the fastest is reported
+
+
+@dataclass(frozen=True, kw_only=True)
+class Flops:
+    """Analytic FLOPs (multiply-add = 2) of one forward pass, split by what the cache saves."""
+
+    step_linear: float  # per step, cached: every matmul except the source/context projections
+    step_attention: float  # per step: QK^T and AV of self- and cross-attention
+    context: float  # source embedding + per-layer K/V projections (once with the cache)
+
+    @property
+    def step_cached(self) -> float:
+        return self.step_linear + self.step_attention
+
+    @property
+    def step_uncached(self) -> float:
+        return self.step_cached + self.context
+
+
+def analytic_flops(
+    config: DiTConfig,
+    *,
+    batch: int,
+    num_targets: int,
+    num_tokens: int,
+    num_sources: int,
+    num_source_tokens: int,
+) -> Flops:
+    """Count the matmul FLOPs of ``DiT.forward`` (element-wise ops are ignored)."""
+    width, hidden = config.width, int(config.width * config.mlp_ratio)
+    n = batch * num_targets * num_tokens  # target tokens in the batch
+    m = config.num_taps * num_sources * num_source_tokens  # context tokens per sample
+    views = batch * num_targets
+    mod_ca = 3 if config.cross_attn_modulation == "adaln_zero" else 0
+    linear = 2 * n * config.in_dim * width  # x_embed
+    linear += 2 * batch * (config.frequency_embedding_size * width + width * width)  # timestep MLP
+    linear += 2 * views * (config.pose_encoder.feature_dim * width + width * width)  # pose MLP
+    cross = 2 * n * width * width * 2  # cross-attention q and output projections
+    mlp = 2 * n * width * hidden * 2
+    block = 2 * n * width * 3 * width + 2 * n * width * width + cross + mlp  # qkv, proj, cross, MLP
+    block += 2 * views * width * (6 + mod_ca) * width  # adaLN
+    final = cross + mlp + 2 * n * width * config.in_dim + 2 * views * width * (5 + mod_ca) * width
+    linear += config.depth * block + final
+    attention = config.depth * 4 * batch * (num_targets * num_tokens) ** 2 * width  # self: QK^T + AV
+    attention += (config.depth + 1) * 4 * n * m * width  # cross
+    context = 2 * batch * m * config.source_dim * width  # per-tap source projections
+    context += (config.depth + 1) * 2 * batch * m * width * 2 * width  # K/V of every layer
+    return Flops(step_linear=float(linear), step_attention=float(attention), context=float(context))
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _autocast(device: torch.device, dtype: torch.dtype):
+    if dtype == torch.float32:
+        return contextlib.nullcontext()
+    return torch.autocast(device.type, dtype=dtype)
+
+
+def dense_matmul_gflops(
+    dtype: torch.dtype, device: torch.device, *, size: int, seconds: float = 1.0
+) -> float:
+    """GFLOP/s of a square ``size x size`` matmul in ``dtype``: the machine's practical peak."""
+    a = torch.randn(size, size, device=device).to(dtype)
+    b = torch.randn(size, size, device=device).to(dtype)
+    for _ in range(2):
+        a @ b
+    _sync(device)
+    reps, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        for _ in range(10 if device.type == "cuda" else 1):  # keep a GPU queue busy between syncs
+            a @ b
+            reps += 1
+        _sync(device)
+    return 2 * size**3 * reps / (time.perf_counter() - start) / 1e9
+
+
+def _problem(case: Case, device: torch.device) -> dict:
+    h, w = case.grid
+    gen = torch.Generator(device=device).manual_seed(0)
+    sources = [
+        torch.randn(1, case.num_sources, h * w, case.config.source_dim, generator=gen, device=device)
+        for _ in range(case.config.num_taps)
+    ]
+    pose12 = torch.randn(1, case.num_targets, 12, generator=gen, device=device)
+    return dict(sources=sources, pose12=pose12, grid=case.grid, config=FlowMatchingConfig(), generator=gen)
+
+
+def warm_up(case: Case, model: DiT, dtype: torch.dtype, *, device: torch.device) -> None:
+    """One uncached step: loads diffusers, creates the kernels and fills the allocator."""
+    with torch.no_grad(), _autocast(device, dtype):
+        sample_tokens(model, **_problem(case, device), num_steps=1, use_cache=False)
+    _sync(device)
+
+
+def time_sampling(
+    case: Case, model: DiT, dtype: torch.dtype, *, use_cache: bool, device: torch.device
+) -> dict:
+    """Time one sampling run of ``case.num_steps`` steps, and the cache's precompute alone."""
+    problem = _problem(case, device)
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    with torch.no_grad(), _autocast(device, dtype):
+        precompute = 0.0
+        if use_cache:
+            start = time.perf_counter()
+            model.precompute_context(problem["sources"], source_grid=case.grid)
+            _sync(device)
+            precompute = time.perf_counter() - start
+        start = time.perf_counter()
+        sample_tokens(model, **problem, num_steps=case.num_steps, use_cache=use_cache)
+        _sync(device)
+        total = time.perf_counter() - start
+    result = {"total_s": total, "precompute_s": min(precompute, total)}
+    if device.type == "cuda":
+        result["peak_memory_gib"] = torch.cuda.max_memory_allocated(device) / 2**30
+    return result
+
+
+def _fastest(
+    case: Case,
+    model: DiT,
+    dtype: torch.dtype,
+    *,
+    device: torch.device,
+    matmul_size: int,
+    matmul_seconds: float,
+) -> tuple[dict[bool, dict], float]:
+    """Cached and uncached runs interleaved ``case.repeats`` times, each with a matmul measurement.
+
+    Keeps the fastest run of each kind and the fastest matmul: on a shared machine these are
+    the least disturbed, and interleaving exposes both kinds to the same load.
+    """
+    best: dict[bool, dict] = {}
+    matmul = 0.0
+    for _ in range(case.repeats):
+        seconds = matmul_seconds / case.repeats
+        matmul = max(matmul, dense_matmul_gflops(dtype, device, size=matmul_size, seconds=seconds))
+        for use_cache in (True, False):
+            timing = time_sampling(case, model, dtype, use_cache=use_cache, device=device)
+            if use_cache not in best or timing["total_s"] < best[use_cache]["total_s"]:
+                best[use_cache] = timing
+    for timing in best.values():
+        timing["per_step_s"] = (timing["total_s"] - timing["precompute_s"]) / case.num_steps
+    return best, matmul
+
+
+def default_cases(device: torch.device, *, vggt_depth: int | None, vggt_steps: int | None) -> dict[str, Case]:
+    """``tiny``, ``vggt1b`` (1 -> 1) and ``vggt1b_2to4``; on a GPU the VGGT cases run at full depth."""
+    on_gpu = device.type == "cuda"
+    depth = vggt_depth or (12 if on_gpu else 1)
+    tiny = dataclasses.replace(dit_tiny(64, depth=2, num_heads=4), tap_dim=64)
+    vggt = dataclasses.replace(dit_vggt_1b(), depth=depth)
+    vggt_case = dict(
+        config=vggt, grid=(37, 37), num_steps=vggt_steps or (50 if on_gpu else 2), full_depth=12,
+        repeats=3 if on_gpu else 1,
+    )  # fmt: skip
+    return {
+        "tiny": Case(
+            name="tiny 2->4",
+            config=tiny,
+            num_sources=2,
+            num_targets=4,
+            grid=(6, 8),
+            num_steps=50,
+            full_depth=2,
+            repeats=3,
+        ),  # fmt: skip
+        "vggt1b": Case(name=f"VGGT-1B-shaped 1->1, {depth} blk", num_sources=1, num_targets=1, **vggt_case),
+        "vggt1b_2to4": Case(
+            name=f"VGGT-1B-shaped 2->4, {depth} blk", num_sources=2, num_targets=4, **vggt_case
+        ),
+    }
+
+
+def run_case(
+    case: Case, dtypes: list[str], device: torch.device, *, matmul_size: int, matmul_seconds: float
+) -> list[dict]:
+    model = DiT(case.config).to(device).eval()
+    h, w = case.grid
+    flops = analytic_flops(
+        case.config, batch=1, num_targets=case.num_targets, num_tokens=h * w,
+        num_sources=case.num_sources, num_source_tokens=h * w,
+    )  # fmt: skip
+    full = analytic_flops(
+        dataclasses.replace(case.config, depth=case.full_depth), batch=1, num_targets=case.num_targets,
+        num_tokens=h * w, num_sources=case.num_sources, num_source_tokens=h * w,
+    )  # fmt: skip
+    rows = []
+    for dtype_name in dtypes:
+        warm_up(case, model, DTYPES[dtype_name], device=device)
+        timings, matmul = _fastest(
+            case,
+            model,
+            DTYPES[dtype_name],
+            device=device,
+            matmul_size=matmul_size,
+            matmul_seconds=matmul_seconds,
+        )
+        for use_cache, timing in timings.items():
+            steps = case.num_steps
+            executed = flops.context + steps * flops.step_cached if use_cache else steps * flops.step_uncached
+            step_flops = flops.step_cached if use_cache else flops.step_uncached
+            # 50 steps at the measured per-step rate; full depth scaled by the FLOP ratio.
+            t50 = timing["precompute_s"] + 50 * timing["per_step_s"]
+            scale = (full.step_cached if use_cache else full.step_uncached) / step_flops
+            t50_full = (
+                timing["precompute_s"] * full.context / flops.context + 50 * timing["per_step_s"] * scale
+            )
+            rows.append({
+                "case": case.name, "dtype": dtype_name, "cache": use_cache, "steps_run": steps,
+                "per_step_s": timing["per_step_s"], "precompute_s": timing["precompute_s"],
+                "total_s": timing["total_s"],
+                "s_per_target_view_measured": timing["total_s"] / case.num_targets,
+                "s_per_target_view_50_steps": t50 / case.num_targets,
+                "s_per_target_view_50_steps_full_depth": t50_full / case.num_targets,
+                "achieved_gflops": executed / timing["total_s"] / 1e9,
+                "matmul_gflops": matmul, "matmul_size": matmul_size,
+                "gflop_per_step": step_flops / 1e9,
+                **({"peak_memory_gib": timing["peak_memory_gib"]} if "peak_memory_gib" in timing else {}),
+            })  # fmt: skip
+    del model
+    return rows
+
+
+def print_rows(rows: list[dict]) -> None:
+    header = (
+        f"{'case':<34} {'dtype':<5} {'cache':<5} {'steps':>5} {'s/step':>8} {'GFLOP/step':>10} "
+        f"{'GFLOP/s':>8} {'matmul':>8} {'%peak':>6} {'s/view(run)':>11} {'s/view@50':>10} {'@50,full':>9}"
+    )
+    print(header)
+    print("-" * len(header))
+    for r in rows:
+        print(
+            f"{r['case']:<34} {r['dtype']:<5} {'on' if r['cache'] else 'off':<5} {r['steps_run']:>5} "
+            f"{r['per_step_s']:>8.3f} {r['gflop_per_step']:>10.1f} {r['achieved_gflops']:>8.0f} "
+            f"{r['matmul_gflops']:>8.0f} {100 * r['achieved_gflops'] / r['matmul_gflops']:>5.0f}% "
+            f"{r['s_per_target_view_measured']:>11.2f} {r['s_per_target_view_50_steps']:>10.2f} "
+            f"{r['s_per_target_view_50_steps_full_depth']:>9.1f}"
+        )
+    by_key = {(r["case"], r["dtype"], r["cache"]): r for r in rows}
+    print()
+    for (case, dtype, cache), r in by_key.items():
+        if cache and (case, dtype, False) in by_key:
+            off = by_key[(case, dtype, False)]
+            print(
+                f"cache speed-up  {case} {dtype}: per step x{off['per_step_s'] / r['per_step_s']:.2f}, "
+                f"50-step sampling x{off['s_per_target_view_50_steps'] / r['s_per_target_view_50_steps']:.2f}"
+            )
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    parser.add_argument("--cases", default=None, help="comma list of: tiny, vggt1b, vggt1b_2to4")
+    parser.add_argument("--dtypes", default="fp32,bf16", help="comma list of: fp32, bf16")
+    parser.add_argument("--vggt-depth", type=int, default=None, help="VGGT-shaped blocks (1 CPU, 12 GPU)")
+    parser.add_argument(
+        "--vggt-steps", type=int, default=None, help="steps run (default: 2 on CPU, 50 on GPU)"
+    )
+    parser.add_argument(
+        "--tiny-steps", type=int, default=None, help="steps run for the tiny case (default 50)"
+    )
+    parser.add_argument(
+        "--matmul-size", type=int, default=None, help="dense matmul size (2048 CPU, 8192 GPU)"
+    )
+    parser.add_argument("--matmul-seconds", type=float, default=1.0, help="how long to time the dense matmul")
+    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    parser.add_argument("--json", default=None, help="also write the rows to this JSON file")
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise SystemExit("--device cuda: no CUDA device is available")
+        torch.backends.cuda.matmul.allow_tf32 = False  # fp32 means fp32 here
+    dtypes = [d.strip() for d in args.dtypes.split(",") if d.strip()]
+    unknown = sorted(set(dtypes) - set(DTYPES))
+    if unknown:
+        raise SystemExit(f"--dtypes: unknown {unknown}; choose from {sorted(DTYPES)}")
+    cases = default_cases(device, vggt_depth=args.vggt_depth, vggt_steps=args.vggt_steps)
+    if args.tiny_steps:
+        cases["tiny"] = dataclasses.replace(cases["tiny"], num_steps=args.tiny_steps)
+    default_names = "tiny,vggt1b,vggt1b_2to4" if device.type == "cuda" else "tiny,vggt1b"
+    names = [c.strip() for c in (args.cases or default_names).split(",") if c.strip()]
+    if sorted(set(names) - set(cases)):
+        raise SystemExit(f"--cases: unknown {sorted(set(names) - set(cases))}; choose from {sorted(cases)}")
+    size = args.matmul_size or (8192 if device.type == "cuda" else 2048)
+    device_name = (
+        torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU x{torch.get_num_threads()}"
+    )
+    print(f"device: {device_name}, torch {torch.__version__}")
+    rows = []
+    for name in names:
+        rows += run_case(cases[name], dtypes, device, matmul_size=size, matmul_seconds=args.matmul_seconds)
+    print()
+    print_rows(rows)
+    print(
+        f"\nmatmul: dense {size}x{size} matmul GFLOP/s of the same dtype, measured between the case's runs."
+        "\ns/view(run): measured for the steps run; s/view@50: precompute + 50 x measured per-step time;"
+        "\n@50,full: the same scaled by the analytic FLOPs of the full-depth model (an extrapolation)."
+    )
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"device": device_name, "torch": torch.__version__, "rows": rows}, f, indent=2)
+    return rows
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,45 @@
+"""Z3D's diffusion core: pose encoder, DiT denoiser, flow-matching schedule and sampler.
+
+Pure modules, independent of data and backbone. Importing this package does not import
+diffusers; :mod:`z3d.diffusion.sampling` does so on first use.
+"""
+
+from z3d.diffusion.dit import DIT_PRESETS, ContextCache, DiT, DiTConfig, dit_tiny, dit_vggt_1b
+from z3d.diffusion.normalization import TokenStandardizer
+from z3d.diffusion.pose_encoder import PoseEncoder, PoseEncoderConfig
+from z3d.diffusion.sampling import make_scheduler, sample_flow, sample_tokens
+from z3d.diffusion.schedules import (
+    FlowMatchingConfig,
+    add_noise,
+    dimension_shift,
+    euler_step,
+    inference_sigmas,
+    sample_training_sigmas,
+    shift_sigmas,
+    velocity_target,
+    x0_from_velocity,
+)
+
+__all__ = [
+    "DIT_PRESETS",
+    "ContextCache",
+    "DiT",
+    "DiTConfig",
+    "FlowMatchingConfig",
+    "PoseEncoder",
+    "PoseEncoderConfig",
+    "TokenStandardizer",
+    "add_noise",
+    "dimension_shift",
+    "dit_tiny",
+    "dit_vggt_1b",
+    "euler_step",
+    "inference_sigmas",
+    "make_scheduler",
+    "sample_flow",
+    "sample_tokens",
+    "sample_training_sigmas",
+    "shift_sigmas",
+    "velocity_target",
+    "x0_from_velocity",
+]

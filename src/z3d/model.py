@@ -1,0 +1,207 @@
+"""The Z3D model: a frozen 3DFM backbone + the DiT denoiser + a token standardiser.
+
+It only *composes* (as ``VGGT`` composes its aggregator and heads). What the paper's
+method does, in the order it happens (paper §3.2–3.3, DECISIONS §1–7):
+
+1. Sources are encoded **alone** (all inference will ever have); their patch tokens at
+   every DPT tap condition the denoiser.
+2. Targets are encoded **jointly with the sources** (source 0 first, so target tokens live
+   in the frame source 0 anchors); their patch tokens at the backbone's ``target_tap`` are
+   the clean signal ``x0`` (standardised per channel).
+3. Each target's 12-d pose relative to source 0, translations divided by source 0's median
+   depth, conditions the denoiser through adaLN.
+4. Flow matching: ``x_σ = (1-σ) x0 + σ ε``, the denoiser predicts ``ε - x0``.
+5. Sampled tokens are de-standardised and decoded by the frozen DPT head, the other taps
+   filled by ``fill`` (DECISIONS §2).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from z3d.backbones.base import FillMode, TokenBackbone, fill_taps
+from z3d.diffusion.dit import DiT, DiTConfig
+from z3d.diffusion.normalization import TokenStandardizer
+from z3d.diffusion.sampling import sample_tokens
+from z3d.diffusion.schedules import (
+    FlowMatchingConfig,
+    add_noise,
+    sample_training_sigmas,
+    velocity_target,
+)
+from z3d.geometry.cameras import pose_vector_12d
+from z3d.utils.shapes import check_shapes
+
+
+@dataclass(frozen=True, kw_only=True)
+class Z3DConfig:
+    """The Z3D model (the backbone's own config travels with the backbone's weights).
+
+    Attributes:
+        backbone_arch: registry name of the backbone family (``z3d.backbones.registry``).
+        dit: the denoiser; its width and tap count must match the backbone's tokens.
+        flow: flow-matching training and sampling settings.
+        fill: how the DPT taps other than ``target_tap`` are filled when decoding.
+    """
+
+    backbone_arch: str = "vggt"
+    dit: DiTConfig
+    flow: FlowMatchingConfig = field(default_factory=FlowMatchingConfig)
+    fill: FillMode = "replicate"
+
+
+def source_depth_scale(depth: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Median valid depth of each sample's source 0 (DECISIONS §5); ``[B, S, H, W]`` -> ``[B]``."""
+    scales = []
+    for d, v in zip(depth[:, 0], valid[:, 0]):
+        values = d[v & (d > 0) & torch.isfinite(d)]
+        if values.numel() == 0:
+            raise ValueError("source depth: source view 0 has no valid depth to set the pose scale")
+        scales.append(values.median())
+    return torch.stack(scales)
+
+
+def relative_pose12(
+    cam_from_world_src0: torch.Tensor, cam_from_world_tgt: torch.Tensor, scale: torch.Tensor
+) -> torch.Tensor:
+    """12-d pose of every target relative to source 0, translations divided by ``scale`` [B].
+
+    Shapes:
+        cam_from_world_src0 [B, 4, 4], cam_from_world_tgt [B, S_tgt, 4, 4] -> [B, S_tgt, 12].
+    """
+    check_shapes(src0=(cam_from_world_src0, "B 4 4"), tgt=(cam_from_world_tgt, "B S 4 4"), scale=(scale, "B"))
+    pose = pose_vector_12d(
+        cam_from_world_tgt.double(),
+        cam_from_world_src0[:, None].double(),
+        translation_scale=(1.0 / scale.double())[:, None],
+    )
+    return pose.float()  # [B, S_tgt, 12]
+
+
+class Z3DModel(nn.Module):
+    """Frozen backbone + trainable denoiser + token statistics.
+
+    Args:
+        config: the model configuration.
+        backbone: a frozen 3DFM implementing :class:`TokenBackbone`.
+    """
+
+    def __init__(self, config: Z3DConfig, backbone: nn.Module):
+        super().__init__()
+        if not isinstance(backbone, TokenBackbone):
+            raise TypeError(f"Z3DModel: {type(backbone).__name__} does not implement TokenBackbone")
+        if config.dit.in_dim != backbone.token_dim or config.dit.source_dim != backbone.token_dim:
+            raise ValueError(
+                f"Z3DConfig.dit: token_dim {config.dit.in_dim} / tap_dim {config.dit.source_dim} must equal "
+                f"the backbone's token_dim {backbone.token_dim}"
+            )
+        if config.dit.num_taps != len(backbone.tap_layers):
+            raise ValueError(
+                f"Z3DConfig.dit.num_taps {config.dit.num_taps} != backbone taps {len(backbone.tap_layers)}"
+            )
+        self.config = config
+        self.backbone = backbone.eval().requires_grad_(False)
+        self.denoiser = DiT(config.dit)
+        self.standardizer = TokenStandardizer(backbone.token_dim)
+
+    def train(self, mode: bool = True) -> Z3DModel:
+        super().train(mode)
+        self.backbone.eval()  # frozen: never in training mode
+        return self
+
+    # -- features ------------------------------------------------------------------------
+    @torch.no_grad()
+    def encode_sources(self, src_images: torch.Tensor) -> tuple[list[torch.Tensor], tuple[int, int]]:
+        """Source patch tokens at every tap, the sources encoded alone.
+
+        Shapes:
+            src_images [B, S_src, 3, H, W] -> L x [B, S_src, P, C], grid (h, w).
+        """
+        tokens = self.backbone.encode(src_images)
+        return [t.float() for t in tokens.patch_taps()], tokens.grid
+
+    @torch.no_grad()
+    def encode_targets(self, src_images: torch.Tensor, tgt_images: torch.Tensor) -> torch.Tensor:
+        """Target patch tokens at ``target_tap``, encoded jointly after the sources.
+
+        Shapes:
+            src_images [B, S_src, 3, H, W], tgt_images [B, S_tgt, 3, H, W] -> [B, S_tgt, P, C].
+        """
+        num_src = src_images.shape[1]
+        tokens = self.backbone.encode(torch.cat([src_images, tgt_images], dim=1))
+        return tokens.patch_taps()[self.backbone.target_tap][:, num_src:].float()
+
+    # -- training ------------------------------------------------------------------------
+    def flow_loss(
+        self,
+        sources: Sequence[torch.Tensor],
+        x0_tokens: torch.Tensor,
+        pose12: torch.Tensor,
+        *,
+        grid: tuple[int, int],
+        generators: Sequence[torch.Generator],
+    ) -> torch.Tensor:
+        """Velocity MSE of one batch (one generator per sample: noise independent of batching).
+
+        Shapes:
+            sources L x [B, S_src, P, C], x0_tokens [B, S_tgt, P, C], pose12 [B, S_tgt, 12].
+        """
+        B, S, P, C = x0_tokens.shape
+        if len(generators) != B:
+            raise ValueError(f"flow_loss: {len(generators)} generators for a batch of {B}")
+        x0 = self.standardizer.normalize(x0_tokens)
+        shift = self.config.flow.resolve_shift(num_views=S, num_tokens=P, dim=C)
+        sigma = torch.cat(
+            [sample_training_sigmas(1, shift=shift, config=self.config.flow, generator=g) for g in generators]
+        ).to(x0.device)  # [B]
+        noise = torch.stack([torch.randn(S, P, C, generator=g) for g in generators]).to(x0.device)
+        x_t = add_noise(x0, noise, sigma)
+        velocity = self.denoiser(x_t, sigma, pose12, grid=grid, sources=sources)
+        return torch.mean((velocity.float() - velocity_target(x0, noise)) ** 2)
+
+    # -- inference -----------------------------------------------------------------------
+    @torch.no_grad()
+    def sample(
+        self,
+        sources: Sequence[torch.Tensor],
+        pose12: torch.Tensor,
+        *,
+        grid: tuple[int, int],
+        num_steps: int | None = None,
+        generator: torch.Generator | None = None,
+        use_cache: bool = True,
+    ) -> torch.Tensor:
+        """Sample de-standardised target tokens ``[B, S_tgt, P, C]`` (float32)."""
+        tokens = sample_tokens(
+            self.denoiser,
+            sources=sources,
+            pose12=pose12,
+            grid=grid,
+            config=self.config.flow,
+            generator=generator,
+            num_steps=num_steps,
+            use_cache=use_cache,
+        )
+        return self.standardizer.denormalize(tokens)
+
+    @torch.no_grad()
+    def decode(
+        self,
+        target_tokens: torch.Tensor,
+        *,
+        grid: tuple[int, int],
+        sources: Sequence[torch.Tensor] | None = None,
+        fill: FillMode | None = None,
+    ):
+        """Depth (+conf) ``[B, S_tgt, H, W]`` from target tokens at ``target_tap`` via the frozen DPT head."""
+        taps = fill_taps(
+            {self.backbone.target_tap: target_tokens},
+            num_taps=len(self.backbone.tap_layers),
+            fill=fill or self.config.fill,
+            source_taps=sources,
+        )
+        return self.backbone.decode_depth(taps, grid=grid)

@@ -1,0 +1,216 @@
+"""The Z3D DiT denoiser: shapes, zero-init, per-view conditioning, cache, gradients, config."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from z3d.diffusion.dit import DiT, DiTConfig, dit_tiny, dit_vggt_1b, sincos_pos_embed_2d
+from z3d.diffusion.schedules import euler_step
+from z3d.utils.config import config_from_dict, config_to_dict
+
+WIDTH = 32
+TAP_DIM = 24
+
+
+def _config(**overrides) -> DiTConfig:
+    return dataclasses.replace(dit_tiny(WIDTH, tap_dim=TAP_DIM), **overrides)
+
+
+def _inputs(
+    batch: int, num_src: int, num_tgt: int, grid: tuple[int, int], source_grid=None, *, seed: int = 0
+):
+    gen = torch.Generator().manual_seed(seed)
+    h, w = grid
+    hs, ws = grid if source_grid is None else source_grid
+    x_t = torch.randn(batch, num_tgt, h * w, WIDTH, generator=gen)
+    t = torch.rand(batch, generator=gen)
+    pose12 = torch.randn(batch, num_tgt, 12, generator=gen)
+    sources = [torch.randn(batch, num_src, hs * ws, TAP_DIM, generator=gen) for _ in range(4)]
+    return x_t, t, pose12, sources
+
+
+def _randomize(model: DiT, std: float = 0.2) -> DiT:
+    """Give every parameter (zero-initialised ones included) a non-trivial value."""
+    gen = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for param in model.parameters():
+            param.copy_(torch.randn(param.shape, generator=gen) * std)
+    return model
+
+
+@pytest.mark.parametrize(
+    ("batch", "num_src", "num_tgt", "grid", "source_grid"),
+    [
+        (1, 1, 1, (2, 3), None),  # 1 -> 1
+        (2, 2, 4, (3, 2), None),  # 2 -> 4
+        (1, 2, 3, (2, 5), (3, 3)),  # odd target count, rectangular, source grid of its own
+    ],
+)
+@pytest.mark.parametrize("cross_attn_modulation", ["none", "adaln_zero"])
+def test_shapes(batch, num_src, num_tgt, grid, source_grid, cross_attn_modulation) -> None:
+    model = _randomize(DiT(_config(cross_attn_modulation=cross_attn_modulation)))
+    x_t, t, pose12, sources = _inputs(batch, num_src, num_tgt, grid, source_grid)
+    v = model(x_t, t, pose12, grid=grid, sources=sources, source_grid=source_grid)
+    assert v.shape == x_t.shape
+    assert torch.isfinite(v).all()
+    cache = model.precompute_context(sources, source_grid=source_grid or grid)
+    num_ctx = 4 * num_src * (source_grid or grid)[0] * (source_grid or grid)[1]
+    assert len(cache.layers) == model.config.depth + 1
+    assert cache.layers[0].keys.shape == (
+        batch,
+        model.config.num_heads,
+        num_ctx,
+        WIDTH // model.config.num_heads,
+    )
+
+
+def test_zero_init_first_step_is_identity() -> None:
+    model = DiT(_config())
+    x_t, t, pose12, sources = _inputs(2, 2, 3, (2, 3))
+    v = model(x_t, t, pose12, grid=(2, 3), sources=sources)
+    assert torch.count_nonzero(v) == 0  # the final projection starts at exactly zero
+    assert torch.equal(euler_step(x_t, v, 1.0, 0.98), x_t)
+    for block in model.blocks:
+        assert torch.count_nonzero(block.adaLN_modulation.linear.weight) == 0
+    assert torch.count_nonzero(model.final_layer.adaLN_modulation.linear.weight) == 0
+
+
+@pytest.mark.parametrize("cross_attn_modulation", ["none", "adaln_zero"])
+def test_cache_on_off_identical(cross_attn_modulation: str) -> None:
+    model = _randomize(DiT(_config(cross_attn_modulation=cross_attn_modulation)))
+    x_t, t, pose12, sources = _inputs(2, 2, 3, (3, 2))
+    uncached = model(x_t, t, pose12, grid=(3, 2), sources=sources)
+    cache = model.precompute_context(sources, source_grid=(3, 2))
+    cached = model(x_t, t, pose12, grid=(3, 2), context=cache)
+    assert torch.allclose(cached, uncached, atol=1e-6, rtol=0)
+    # a cache repeated over the batch serves several noise samples per scene
+    repeated = cache.repeat_batch(2)
+    x2, t2, p2 = x_t.repeat_interleave(2, 0), t.repeat_interleave(2, 0), pose12.repeat_interleave(2, 0)
+    assert torch.allclose(model(x2, t2, p2, grid=(3, 2), context=repeated)[::2], uncached, atol=1e-5)
+
+
+def test_target_views_attend_jointly_and_are_conditioned_per_view() -> None:
+    model = _randomize(DiT(_config()))
+    x_t, t, pose12, sources = _inputs(1, 1, 3, (2, 3))
+    base = model(x_t, t, pose12, grid=(2, 3), sources=sources)
+    # Permuting the target views (tokens and poses together) permutes the output: conditioning
+    # travels with each view, and nothing else distinguishes views.
+    perm = torch.tensor([2, 0, 1])
+    permuted = model(x_t[:, perm], t, pose12[:, perm], grid=(2, 3), sources=sources)
+    assert torch.allclose(permuted, base[:, perm], atol=1e-5)
+    # Changing only view 0's tokens changes view 2's output: joint self-attention.
+    x_other = x_t.clone()
+    x_other[:, 0] += 1.0
+    changed = model(x_other, t, pose12, grid=(2, 3), sources=sources)
+    assert not torch.allclose(changed[:, 2], base[:, 2], atol=1e-4)
+    # The same tokens under two different poses give different outputs.
+    same = model(x_t[:, :1].expand(1, 2, -1, -1), t, pose12[:, :2], grid=(2, 3), sources=sources)
+    assert not torch.allclose(same[:, 0], same[:, 1], atol=1e-4)
+
+
+def test_positions_depend_on_grid_shape() -> None:
+    model = _randomize(DiT(_config()))
+    x_t, t, pose12, sources = _inputs(1, 1, 1, (2, 3))
+    a = model(x_t, t, pose12, grid=(2, 3), sources=sources)
+    b = model(x_t, t, pose12, grid=(3, 2), sources=sources)
+    assert not torch.allclose(a, b, atol=1e-4)
+    pos = sincos_pos_embed_2d(2, 3, 16)
+    assert pos.shape == (6, 16)
+    cols = torch.tensor([0, 1, 2, 0, 1, 2])
+    assert torch.allclose(pos[:, 0], torch.sin(cols.float()))  # first half: column, ω_0 = 1
+    assert torch.allclose(pos[:, 8], torch.sin(torch.tensor([0.0, 0, 0, 1, 1, 1])))  # second half: row
+
+
+def test_raises() -> None:
+    model = DiT(_config())
+    x_t, t, pose12, sources = _inputs(2, 1, 2, (2, 3))
+    with pytest.raises(ValueError, match="grid"):
+        model(x_t, t, pose12, grid=(3, 3), sources=sources)
+    with pytest.raises(ValueError, match="sources"):
+        model(x_t, t, pose12, grid=(2, 3), sources=sources[:3])
+    with pytest.raises(ValueError, match=r"sources\[1\]"):
+        bad = [sources[0], sources[1][..., :5], *sources[2:]]
+        model(x_t, t, pose12, grid=(2, 3), sources=bad)
+    with pytest.raises(ValueError, match="pose12"):
+        model(x_t, t, pose12[:, :1], grid=(2, 3), sources=sources)
+    with pytest.raises(ValueError, match="x_t"):
+        model(x_t[..., :8], t, pose12, grid=(2, 3), sources=sources)
+    with pytest.raises(ValueError, match="source_grid"):
+        model(x_t, t, pose12, grid=(2, 3), sources=sources, source_grid=(2, 2))
+    with pytest.raises(ValueError, match="exactly one"):
+        model(x_t, t, pose12, grid=(2, 3))
+    cache = model.precompute_context([s[:1] for s in sources], source_grid=(2, 3))
+    with pytest.raises(ValueError, match="context"):
+        model(x_t, t, pose12, grid=(2, 3), context=cache)
+    with pytest.raises(ValueError, match="num_heads"):
+        DiTConfig(width=30, depth=1, num_heads=4)
+    with pytest.raises(ValueError, match="max_views"):
+        DiT(_config(max_views=1))(
+            x_t, t, pose12, grid=(2, 3), sources=[s.repeat(1, 2, 1, 1) for s in sources]
+        )
+
+
+def test_gradients_reach_every_parameter() -> None:
+    torch.manual_seed(0)
+    model = DiT(_config(cross_attn_modulation="adaln_zero"))
+    initial = {name: p.detach().clone() for name, p in model.named_parameters()}
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-2, weight_decay=0.0)
+    x_t, t, pose12, sources = _inputs(2, 2, 2, (2, 3))
+    target = torch.randn_like(x_t)
+    got_grad = set()
+    # Zero-init layers unlock one after another: output linear, then gates, then the branches.
+    for _ in range(3):
+        optimizer.zero_grad()
+        loss = (model(x_t, t, pose12, grid=(2, 3), sources=sources) - target).square().mean()
+        loss.backward()
+        got_grad |= {n for n, p in model.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
+        optimizer.step()
+    names = {n for n, _ in model.named_parameters()}
+    assert got_grad == names, f"no gradient for {sorted(names - got_grad)}"
+    unchanged = [n for n, p in model.named_parameters() if torch.equal(p, initial[n])]
+    assert not unchanged
+    assert torch.count_nonzero(model.final_layer.linear.weight) > 0
+    assert all(torch.count_nonzero(b.adaLN_modulation.linear.weight) > 0 for b in model.blocks)
+
+
+def test_activation_checkpointing_matches() -> None:
+    plain = _randomize(DiT(_config()))
+    ckpt = DiT(_config(activation_checkpointing=True))
+    ckpt.load_state_dict(plain.state_dict(), strict=True)
+    x_t, t, pose12, sources = _inputs(1, 1, 2, (2, 2))
+    outs = []
+    for model in (plain, ckpt):
+        out = model(x_t, t, pose12, grid=(2, 2), sources=sources)
+        out.square().sum().backward()
+        outs.append((out.detach(), model.blocks[0].attn.qkv.weight.grad.clone()))
+    assert torch.allclose(outs[0][0], outs[1][0], atol=1e-6)
+    assert torch.allclose(outs[0][1], outs[1][1], atol=1e-5)
+
+
+def test_config_roundtrip_and_presets() -> None:
+    config = _config(cross_attn_modulation="adaln_zero", qk_norm=False)
+    reloaded_config = config_from_dict(DiTConfig, config_to_dict(config))
+    assert reloaded_config == config
+    model = _randomize(DiT(config))
+    reloaded = DiT(reloaded_config)
+    reloaded.load_state_dict(model.state_dict(), strict=True)
+    x_t, t, pose12, sources = _inputs(1, 1, 2, (2, 2))
+    assert torch.equal(
+        model(x_t, t, pose12, grid=(2, 2), sources=sources),
+        reloaded(x_t, t, pose12, grid=(2, 2), sources=sources),
+    )
+    full = dit_vggt_1b()
+    assert (full.width, full.depth, full.num_heads, full.in_dim, full.source_dim) == (
+        2048,
+        12,
+        16,
+        2048,
+        2048,
+    )
+    with torch.device("meta"):
+        big = DiT(dataclasses.replace(full, depth=1))
+    per_block = sum(p.numel() for p in big.blocks[0].parameters())
+    assert per_block == pytest.approx(22 * 2048**2, rel=0.01)  # DECISIONS §9: ≈ 22·D² per block

@@ -1,0 +1,119 @@
+"""Sampling with diffusers' FlowMatchEulerDiscreteScheduler: grids, the double shift, x0 recovery."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from z3d.diffusion.dit import DiT, dit_tiny
+from z3d.diffusion.sampling import make_scheduler, sample_flow, sample_tokens
+from z3d.diffusion.schedules import FlowMatchingConfig, dimension_shift, euler_step, inference_sigmas
+
+diffusers = pytest.importorskip("diffusers")
+
+ALPHA_1 = dimension_shift(1, 1369, 2048)  # 26.163
+ALPHA_4 = dimension_shift(4, 1369, 2048)  # 52.326
+
+
+@pytest.mark.parametrize("alpha", [1.0, ALPHA_1, ALPHA_4])
+def test_single_shift_grid_is_the_documented_recipe(alpha: float) -> None:
+    ours = make_scheduler(shift=alpha, num_steps=50, schedule="single_shift")
+    # DIFFUSION.md: a scheduler with shift=α shifts explicit sigmas exactly once.
+    recipe = diffusers.FlowMatchEulerDiscreteScheduler(shift=alpha)
+    recipe.set_timesteps(sigmas=np.linspace(1.0, 0.001, 50))
+    assert torch.allclose(ours.sigmas, recipe.sigmas, atol=1e-6)
+    assert torch.allclose(ours.sigmas, inference_sigmas(50, shift=alpha, schedule="single_shift"), atol=1e-6)
+    assert torch.allclose(ours.timesteps, 1000 * ours.sigmas[:-1], atol=1e-3)
+    assert len(ours.timesteps) == 50 and len(ours.sigmas) == 51
+
+
+@pytest.mark.parametrize(("alpha", "last_sigma"), [(ALPHA_1, 0.4066), (ALPHA_4, 0.7327)])
+def test_diffusers_default_shifts_twice(alpha: float, last_sigma: float) -> None:
+    """diffusers 0.43 (issue 13243): ``set_timesteps(N)`` re-shifts an already shifted sigma_min."""
+    library = diffusers.FlowMatchEulerDiscreteScheduler(shift=alpha)
+    library.set_timesteps(50)
+    ours = make_scheduler(shift=alpha, num_steps=50, schedule="diffusers_default")
+    assert torch.equal(ours.sigmas, library.sigmas)
+    closed_form = inference_sigmas(50, shift=alpha, schedule="diffusers_default")
+    assert torch.allclose(library.sigmas, closed_form, atol=1e-6)
+    single = inference_sigmas(50, shift=alpha, schedule="single_shift")
+    assert (library.sigmas - single).abs().max() > 0.3  # the default grid is not the single shift
+    assert float(library.sigmas[-2]) == pytest.approx(last_sigma, abs=1e-3)
+    assert float(single[-2]) < 0.06
+
+
+def test_schedules_agree_without_shift() -> None:
+    a = make_scheduler(shift=1.0, num_steps=20, schedule="single_shift")
+    b = make_scheduler(shift=1.0, num_steps=20, schedule="diffusers_default")
+    assert torch.allclose(a.sigmas, b.sigmas, atol=1e-6)
+
+
+@pytest.mark.parametrize("schedule", ["single_shift", "diffusers_default"])
+def test_exact_velocity_recovers_x0(schedule: str) -> None:
+    gen = torch.Generator().manual_seed(0)
+    x0, noise = torch.randn(2, 3, 6, 8, generator=gen), torch.randn(2, 3, 6, 8, generator=gen)
+    calls = []
+
+    def exact_velocity(x: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+        calls.append(sigma.clone())
+        return noise - x0
+
+    out = sample_flow(exact_velocity, noise, shift=ALPHA_1, num_steps=50, schedule=schedule)
+    assert (out - x0).abs().max() < 1e-5
+    assert len(calls) == 50 and calls[0].shape == (2,) and float(calls[0][0]) == 1.0
+
+
+def test_scheduler_step_equals_pure_euler_step() -> None:
+    gen = torch.Generator().manual_seed(1)
+    noise = torch.randn(2, 4, 8, generator=gen)
+    weight = torch.randn(8, 8, generator=gen) * 0.3
+
+    def velocity(x: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:  # a non-trivial field
+        return torch.tanh(x @ weight) * (1 + sigma[:, None, None])
+
+    out = sample_flow(velocity, noise, shift=3.0, num_steps=7)
+    sigmas = inference_sigmas(7, shift=3.0)
+    x = noise
+    for sigma, sigma_next in zip(sigmas[:-1], sigmas[1:], strict=True):
+        x = euler_step(x, velocity(x, sigma.expand(2)), sigma, sigma_next)
+    assert torch.allclose(out, x, atol=1e-5)
+
+
+def _model_and_inputs(num_tgt: int = 3, num_src: int = 2, grid: tuple[int, int] = (2, 3)):
+    model = DiT(dit_tiny(16, tap_dim=12))
+    gen = torch.Generator().manual_seed(2)
+    sources = [torch.randn(1, num_src, grid[0] * grid[1], 12, generator=gen) for _ in range(4)]
+    pose12 = torch.randn(1, num_tgt, 12, generator=gen)
+    return model, sources, pose12, grid
+
+
+def test_sample_tokens_zero_init_returns_the_noise() -> None:
+    model, sources, pose12, grid = _model_and_inputs()
+    noise = torch.randn(1, 3, 6, 16)
+    out = sample_tokens(
+        model,
+        sources=sources,
+        pose12=pose12,
+        grid=grid,
+        config=FlowMatchingConfig(num_inference_steps=5),
+        noise=noise,
+    )
+    assert torch.equal(out, noise)  # velocity is exactly 0 at init: every Euler step is the identity
+
+
+def test_sample_tokens_cache_on_off_identical() -> None:
+    model, sources, pose12, grid = _model_and_inputs(num_tgt=4)
+    with torch.no_grad():
+        for param in model.parameters():
+            param.normal_(0, 0.2)
+    config = FlowMatchingConfig(num_inference_steps=4)
+    kwargs = dict(sources=sources, pose12=pose12, grid=grid, config=config)
+    cached = sample_tokens(model, **kwargs, generator=torch.Generator().manual_seed(5), use_cache=True)
+    uncached = sample_tokens(model, **kwargs, generator=torch.Generator().manual_seed(5), use_cache=False)
+    assert cached.shape == (1, 4, 6, 16)
+    assert torch.allclose(cached, uncached, atol=1e-6, rtol=0)
+    noise = torch.randn(1, 4, 6, 16, generator=torch.Generator().manual_seed(5))
+    assert not torch.allclose(cached, noise, atol=1e-3)  # the trained-looking model did move x
+    with pytest.raises(ValueError, match="noise"):
+        sample_tokens(model, **kwargs, noise=torch.randn(1, 4, 6, 15))
