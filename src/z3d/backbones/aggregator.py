@@ -99,6 +99,11 @@ class Aggregator(nn.Module):
         self.camera_token = nn.Parameter(torch.randn(1, 2, 1, c.embed_dim) * 1e-6)
         self.register_token = nn.Parameter(torch.randn(1, 2, c.num_register_tokens, c.embed_dim) * 1e-6)
 
+    @property
+    def patch_start_idx(self) -> int:
+        """Special tokens before the patches of each frame (camera + registers)."""
+        return self.config.patch_start_idx
+
     def normalize(self, images: torch.Tensor) -> torch.Tensor:
         """ImageNet-normalise ``[B, S, 3, H, W]`` images in [0, 1].
 

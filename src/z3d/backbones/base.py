@@ -98,6 +98,35 @@ class TokenBackbone(Protocol):
     def predict_cameras(self, tokens: BackboneTokens) -> CameraPrediction: ...
 
 
+class TokenLayout:
+    """The :class:`TokenBackbone` properties, derived from a VGGT-family model's config.
+
+    Mixed into VGGT, WorldMirror and VGGT-Ω, whose configs all carry ``out_indices``,
+    ``target_tap`` and an ``aggregator`` config with ``token_dim`` and ``image_encoder.patch_size``;
+    the token layout (``patch_start_idx``) comes from the aggregator module itself.
+    """
+
+    @property
+    def tap_layers(self) -> tuple[int, ...]:
+        return tuple(self.config.out_indices)
+
+    @property
+    def target_tap(self) -> int:
+        return self.config.target_tap
+
+    @property
+    def token_dim(self) -> int:
+        return self.config.aggregator.token_dim
+
+    @property
+    def patch_size(self) -> int:
+        return self.config.aggregator.image_encoder.patch_size
+
+    @property
+    def patch_start_idx(self) -> int:
+        return self.aggregator.patch_start_idx
+
+
 def fill_taps(
     available: Mapping[int, torch.Tensor],
     *,

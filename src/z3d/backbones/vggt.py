@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 from z3d.backbones.aggregator import Aggregator, AggregatorConfig
-from z3d.backbones.base import BackboneTokens, CameraPrediction, DepthPrediction
+from z3d.backbones.base import BackboneTokens, CameraPrediction, DepthPrediction, TokenLayout
 from z3d.backbones.image_encoder import DinoV2Config
 from z3d.heads.camera import CameraHead, CameraHeadConfig
 from z3d.heads.dpt import DPTHead, DPTHeadConfig
@@ -93,7 +93,7 @@ class VGGTOutput:
     world_points_conf: torch.Tensor | None
 
 
-class VGGT(nn.Module):
+class VGGT(TokenLayout, nn.Module):
     """VGGT (Wang et al. 2025), our implementation; implements :class:`TokenBackbone`.
 
     Args:
@@ -107,27 +107,6 @@ class VGGT(nn.Module):
         self.camera_head = CameraHead(config.camera_head) if config.camera_head else None
         self.depth_head = DPTHead(config.depth_head) if config.depth_head else None
         self.point_head = DPTHead(config.point_head) if config.point_head else None
-
-    # -- TokenBackbone ---------------------------------------------------------------
-    @property
-    def tap_layers(self) -> tuple[int, ...]:
-        return tuple(self.config.out_indices)
-
-    @property
-    def target_tap(self) -> int:
-        return self.config.target_tap
-
-    @property
-    def token_dim(self) -> int:
-        return self.config.aggregator.token_dim
-
-    @property
-    def patch_size(self) -> int:
-        return self.config.aggregator.image_encoder.patch_size
-
-    @property
-    def patch_start_idx(self) -> int:
-        return self.config.aggregator.patch_start_idx
 
     def encode(self, images: torch.Tensor, *, return_all_layers: bool = False) -> BackboneTokens:
         """Images ``[B, S, 3, H, W]`` in [0, 1] -> tokens at the DPT taps."""

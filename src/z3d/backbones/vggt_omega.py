@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from z3d.backbones.aggregator import IMAGENET_MEAN, IMAGENET_STD, expand_special_tokens
-from z3d.backbones.base import BackboneTokens, CameraPrediction, DepthPrediction
+from z3d.backbones.base import BackboneTokens, CameraPrediction, DepthPrediction, TokenLayout
 from z3d.backbones.dinov3 import AxialRotaryEmbedding, DinoV3, DinoV3Config, TableRotary
 from z3d.heads.camera_omega import OmegaCameraHead, OmegaCameraHeadConfig
 from z3d.heads.dense_omega import OmegaDenseHead, omega_dense_head_config
@@ -141,6 +141,11 @@ class OmegaAggregator(nn.Module):
             return torch.cat([special, tokens[:, n:]], dim=1)  # [B*S, P', C]
         return block(tokens.reshape(B, S * P, C)).reshape(B * S, P, C)  # [B*S, P', C]
 
+    @property
+    def patch_start_idx(self) -> int:
+        """Special tokens before the patches of each frame (camera + 16 registers)."""
+        return self.config.patch_start_idx
+
     def forward(self, images: torch.Tensor, *, layers: Sequence[int] | None = None) -> list[torch.Tensor]:
         """Aggregate a batch of image sequences.
 
@@ -232,7 +237,7 @@ class VGGTOmegaOutput:
     depth_conf: torch.Tensor | None
 
 
-class VGGTOmega(nn.Module):
+class VGGTOmega(TokenLayout, nn.Module):
     """VGGT-Ω, our implementation; implements :class:`z3d.backbones.base.TokenBackbone`.
 
     Args:
@@ -245,27 +250,6 @@ class VGGTOmega(nn.Module):
         self.aggregator = OmegaAggregator(config.aggregator)
         self.camera_head = OmegaCameraHead(config.camera_head) if config.camera_head else None
         self.dense_head = OmegaDenseHead(config.dense_head) if config.dense_head else None
-
-    # -- TokenBackbone ---------------------------------------------------------------
-    @property
-    def tap_layers(self) -> tuple[int, ...]:
-        return tuple(self.config.out_indices)
-
-    @property
-    def target_tap(self) -> int:
-        return self.config.target_tap
-
-    @property
-    def token_dim(self) -> int:
-        return self.config.aggregator.token_dim
-
-    @property
-    def patch_size(self) -> int:
-        return self.config.aggregator.image_encoder.patch_size
-
-    @property
-    def patch_start_idx(self) -> int:
-        return self.config.aggregator.patch_start_idx
 
     def encode(self, images: torch.Tensor, *, return_all_layers: bool = False) -> BackboneTokens:
         """Images ``[B, S, 3, H, W]`` in [0, 1] -> tokens at the dense-head taps.

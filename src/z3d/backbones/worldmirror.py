@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from z3d.backbones.aggregator import Aggregator, AggregatorConfig, expand_special_tokens
-from z3d.backbones.base import BackboneTokens, CameraPrediction, DepthPrediction
+from z3d.backbones.base import BackboneTokens, CameraPrediction, DepthPrediction, TokenLayout
 from z3d.backbones.image_encoder import DinoV2Config
 from z3d.heads.camera import CameraHead, CameraHeadConfig
 from z3d.heads.dpt import DPTHead, DPTHeadConfig
@@ -346,7 +346,7 @@ class WorldMirrorOutput:
     normals_conf: torch.Tensor | None
 
 
-class WorldMirror(nn.Module):
+class WorldMirror(TokenLayout, nn.Module):
     """WorldMirror, our implementation; implements :class:`z3d.backbones.base.TokenBackbone`.
 
     Args:
@@ -361,27 +361,6 @@ class WorldMirror(nn.Module):
         self.depth_head = DPTHead(config.depth_head) if config.depth_head else None
         self.point_head = DPTHead(config.point_head) if config.point_head else None
         self.normal_head = DPTHead(config.normal_head) if config.normal_head else None
-
-    # -- TokenBackbone ---------------------------------------------------------------
-    @property
-    def tap_layers(self) -> tuple[int, ...]:
-        return tuple(self.config.out_indices)
-
-    @property
-    def target_tap(self) -> int:
-        return self.config.target_tap
-
-    @property
-    def token_dim(self) -> int:
-        return self.config.aggregator.token_dim
-
-    @property
-    def patch_size(self) -> int:
-        return self.config.aggregator.image_encoder.patch_size
-
-    @property
-    def patch_start_idx(self) -> int:
-        return self.aggregator.patch_start_idx
 
     def encode(
         self,
