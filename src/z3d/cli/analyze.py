@@ -1,0 +1,100 @@
+"""``z3d analyze``: analyses of a frozen 3DFM (supplement §5's layer-subset analysis)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+app = typer.Typer(
+    name="analyze",
+    help="Analyses of a frozen 3DFM: which DPT taps carry the depth (supplement §5).",
+    no_args_is_help=True,
+    add_completion=False,
+)
+
+
+@app.callback()
+def _group() -> None:
+    """Analyses of a frozen 3DFM (``z3d analyze layers``)."""
+    # A callback keeps the group a group: with a single command typer would collapse it.
+
+
+@app.command("layers")
+def layers(
+    backbone: Path = typer.Option(
+        ..., "--backbone", help="z3d backbone directory (config.json + model.safetensors)"
+    ),
+    data: Path = typer.Option(..., "--data", help="dataset root holding <split>/<scene>/"),
+    out: Path = typer.Option(..., "--out", help="output directory (layers.md, layers.json, layers.png)"),
+    split: str = typer.Option("test", "--split", help="split whose target views are decoded"),
+    num_sources: int = typer.Option(1, "--num-sources", min=1, help="source views per sample"),
+    num_targets: int = typer.Option(1, "--num-targets", min=1, help="target views per sample"),
+    sequence_key: str | None = typer.Option(None, "--sequence-key", help="mined sequences, e.g. '1to1:high'"),
+    resolution: str | None = typer.Option(None, "--resolution", help="'H,W' (default: the stored size)"),
+    fill: str = typer.Option("replicate,zeros,source_mean", "--fill", help="comma-separated fill modes"),
+    align: str = typer.Option("irls", "--align", help="alignment of the GT comparison (DECISIONS §13)"),
+    max_samples: int = typer.Option(64, "--max-samples", min=1, help="evenly spaced samples of the split"),
+    batch_size: int = typer.Option(4, "--batch-size", min=1, help="samples per batch"),
+    seed: int = typer.Option(0, "--seed", help="seed of the per-item generators"),
+    device: str = typer.Option("cpu", "--device", help="torch device"),
+) -> None:
+    """Decode target tokens through every subset of the DPT taps with each fill mode; table + figure."""
+    from rich.progress import Progress
+
+    from z3d.backbones.checkpoint import load_backbone
+    from z3d.cli.probe import parse_resolution
+    from z3d.data.dataset import SceneDataset
+    from z3d.data.sample import collate
+    from z3d.eval.metrics import ALIGN_MODES, AlignmentConfig
+    from z3d.probes.layers import LayerAnalysisConfig, analyze_layers, layer_figure, layer_table_markdown
+    from z3d.probes.ldi_task import spread_indices
+    from z3d.utils.io import atomic_path, write_json_atomic
+
+    if align not in ALIGN_MODES:
+        raise typer.BadParameter(f"--align: {align!r} is not one of {ALIGN_MODES}")
+    try:
+        config = LayerAnalysisConfig(
+            fill_modes=tuple(m.strip() for m in fill.split(",") if m.strip()),  # type: ignore[arg-type]
+            alignment=AlignmentConfig(mode=align),  # type: ignore[arg-type]
+        )
+        model = load_backbone(backbone, device=device)
+        dataset = SceneDataset(
+            data,
+            split,
+            num_sources=num_sources,
+            num_targets=num_targets,
+            sequence_key=sequence_key,
+            resolution=parse_resolution(resolution),
+            seed=seed,
+            load_ldi=False,
+        )
+    except (ValueError, FileNotFoundError) as err:
+        typer.echo(f"error: {err}", err=True)
+        raise typer.Exit(1) from None
+    indices = spread_indices(len(dataset), max_samples)
+    chunks = [indices[i : i + batch_size] for i in range(0, len(indices), batch_size)]
+    with Progress(transient=True) as progress:
+        bar = progress.add_task("decoding tap subsets", total=len(chunks))
+
+        def batches():
+            for chunk in chunks:
+                yield collate([dataset[i] for i in chunk])
+                progress.advance(bar)
+
+        rows = analyze_layers(model, batches(), config=config)
+    name = type(model).__name__
+    table = layer_table_markdown(rows)
+    header = (
+        f"# Layer-subset analysis ({name})\n\nbackbone `{backbone}`, data `{data}` split `{split}`: "
+        f"{rows[0]['num_views']} target views ({num_sources}to{num_targets}); "
+        f"'vs full' is unaligned, 'vs GT' uses {align} alignment.\n\n"
+    )
+    with atomic_path(out / "layers.md") as tmp:
+        tmp.write_text(header + table)
+    write_json_atomic(
+        out / "layers.json", {"backbone": str(backbone), "tap_layers": list(model.tap_layers), "rows": rows}
+    )
+    layer_figure(rows, out / "layers.png", title=f"{name}: depth from subsets of the DPT taps")
+    typer.echo(table, nl=False)
+    typer.echo(f"wrote {out / 'layers.md'}, {out / 'layers.json'} and {out / 'layers.png'}", err=True)
