@@ -1,0 +1,633 @@
+"""``Z3DPipeline``: source images + target cameras -> depth at the targets (paper §3.3).
+
+What a call does, in order:
+
+1. Validate every input (shapes, rigid poses, intrinsics, finiteness) before any model work.
+2. Preprocess the source images to the backbone's resolution (VGGT's loader rule,
+   :func:`z3d.backbones.preprocess.preprocess_images`) and rescale each target's ``K`` by
+   the same rule, so depth comes out on the same pixel grid as the sources.
+3. Encode the sources alone: patch tokens at every DPT tap (the denoiser's conditioning),
+   plus the 3DFM's own source depth and cameras.
+4. Resolve the scale (DECISIONS §5): a ``metric_scale`` the caller passes, else metric
+   ``source_depth``, else a similarity fit of >= 2 posed source camera centres to the 3DFM's
+   predicted ones, else the 3DFM's own units.
+5. Sample target tokens ``num_samples`` times (flow matching, ``num_steps`` Euler steps),
+   decode them with the frozen DPT head, return depth in the caller's units, and the
+   per-pixel mean and standard deviation across samples.
+
+A saved pipeline is a directory: ``config.json`` (the :class:`~z3d.model.Z3DConfig`, the
+preprocessing, free metadata) + ``model.safetensors`` (denoiser + token standardiser) +
+``backbone/`` (the frozen 3DFM in z3d's format, :func:`z3d.backbones.checkpoint.save_pretrained`).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from contextlib import nullcontext
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from PIL import Image
+from torch import nn
+
+from z3d.backbones.checkpoint import load_pretrained, load_state_dict_into, read_state_dict
+from z3d.backbones.checkpoint import save_pretrained as save_backbone
+from z3d.backbones.preprocess import PreprocessMode, preprocess_images
+from z3d.geometry.cameras import (
+    camera_centers,
+    similarity_fit,
+    validate_cam_from_world,
+    validate_finite,
+    validate_intrinsics,
+)
+from z3d.model import Z3DConfig, Z3DModel, relative_pose12
+from z3d.utils.config import config_from_dict, config_to_dict
+from z3d.utils.io import atomic_dir
+from z3d.utils.runtime import bf16_supported
+
+ScaleSource = Literal["metric_scale", "source_depth", "source_poses", "3dfm"]
+Precision = Literal["auto", "no", "bf16"]
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+BACKBONE_DIR = "backbone"
+FORMAT = "z3d-pipeline"
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True, kw_only=True)
+class PreprocessConfig:
+    """How images are brought to the backbone's resolution (VGGT's loader rule).
+
+    Attributes:
+        mode: ``crop`` (width -> ``target_size``, height by aspect, centre-cropped when taller)
+            or ``pad`` (long side -> ``target_size``, padded white to a square).
+        target_size: pixels; a multiple of the backbone's patch size.
+    """
+
+    mode: PreprocessMode = "crop"
+    target_size: int = 518
+
+
+@dataclass(frozen=True, kw_only=True)
+class Z3DPrediction:
+    """What one pipeline call returns (CPU float32 tensors; OpenCV cameras, K in pixels).
+
+    Attributes:
+        depth: z-depth at every target in the caller's units (mean over samples).
+        depth_std: per-pixel standard deviation across samples (``num_samples > 1``, else None).
+        depth_samples: every sample's depth.
+        depth_conf: the DPT head's confidence, averaged over samples.
+        targets_K: the targets' intrinsics rescaled to the output grid ``image_size``.
+        targets_cam_from_world: the target poses as given.
+        source_depth: the 3DFM's depth of the source views, in the caller's units.
+        source_depth_conf: its confidence.
+        source_cam_from_world: the 3DFM's source cameras (source 0's frame, caller's units).
+        source_K: the 3DFM's source intrinsics (integer pixel centres).
+        scale: caller units per 3DFM unit (depth in the 3DFM's units times ``scale``).
+        scale_source: which input set the scale (DECISIONS §5 order).
+        image_size: ``(H, W)`` of every depth map.
+
+    Shapes:
+        depth, depth_std, depth_conf [S_tgt, H, W]; depth_samples [N, S_tgt, H, W];
+        targets_K [S_tgt, 3, 3]; targets_cam_from_world [S_tgt, 4, 4];
+        source_depth, source_depth_conf [S_src, H, W]; source_cam_from_world [S_src, 4, 4];
+        source_K [S_src, 3, 3].
+    """
+
+    depth: torch.Tensor
+    depth_std: torch.Tensor | None
+    depth_samples: torch.Tensor
+    depth_conf: torch.Tensor
+    targets_K: torch.Tensor
+    targets_cam_from_world: torch.Tensor
+    source_depth: torch.Tensor
+    source_depth_conf: torch.Tensor
+    source_cam_from_world: torch.Tensor
+    source_K: torch.Tensor
+    scale: float
+    scale_source: ScaleSource
+    image_size: tuple[int, int]
+
+
+# -- preprocessing geometry -------------------------------------------------------------------
+def preprocessed_size(
+    image_size: tuple[int, int], *, mode: PreprocessMode, target_size: int, patch_size: int
+) -> tuple[int, int]:
+    """``(H', W')`` that :func:`preprocess_images` gives an image of ``image_size = (W, H)``."""
+    return _preprocess_geometry(image_size, mode=mode, target_size=target_size, patch_size=patch_size)[0]
+
+
+def _preprocess_geometry(
+    image_size: tuple[int, int], *, mode: PreprocessMode, target_size: int, patch_size: int
+) -> tuple[tuple[int, int], tuple[float, float], tuple[int, int]]:
+    """Output size ``(H', W')``, resize factors ``(sx, sy)`` and crop/pad offsets ``(dx, dy)``."""
+    width, height = image_size
+    if mode == "pad" and width < height:
+        new_h, new_w = target_size, round(width * (target_size / height) / patch_size) * patch_size
+    else:
+        new_w, new_h = target_size, round(height * (target_size / width) / patch_size) * patch_size
+    new_w, new_h = max(new_w, patch_size), max(new_h, patch_size)
+    sx, sy = new_w / width, new_h / height
+    if mode == "pad":
+        return (target_size, target_size), (sx, sy), ((target_size - new_w) // 2, (target_size - new_h) // 2)
+    if new_h > target_size:
+        return (target_size, new_w), (sx, sy), (0, -((new_h - target_size) // 2))
+    return (new_h, new_w), (sx, sy), (0, 0)
+
+
+def preprocess_intrinsics(
+    K: torch.Tensor,
+    image_size: tuple[int, int],
+    *,
+    mode: PreprocessMode,
+    target_size: int,
+    patch_size: int,
+) -> tuple[torch.Tensor, tuple[int, int]]:
+    """Rescale intrinsics as :func:`preprocess_images` rescales an image of ``image_size``.
+
+    With integer pixel centres a resize by ``s`` maps ``c -> (c + 0.5)·s − 0.5`` and
+    ``f -> f·s``; a crop or pad then shifts the principal point.
+
+    Args:
+        K: intrinsics in pixels of the original image.
+        image_size: the original ``(W, H)``.
+        mode: the preprocessing mode.
+        target_size: the preprocessing size.
+        patch_size: the backbone's patch size.
+
+    Returns:
+        ``(K', (H', W'))``.
+
+    Shapes:
+        K [..., 3, 3] -> [..., 3, 3].
+    """
+    (out_h, out_w), (sx, sy), (dx, dy) = _preprocess_geometry(
+        image_size, mode=mode, target_size=target_size, patch_size=patch_size
+    )
+    K = K.clone()
+    K[..., 0, :] *= sx  # fx, skew, cx
+    K[..., 1, :] *= sy  # fy, cy
+    K[..., 0, 2] += 0.5 * sx - 0.5 + dx
+    K[..., 1, 2] += 0.5 * sy - 0.5 + dy
+    return K, (out_h, out_w)
+
+
+# -- weights ------------------------------------------------------------------------------------
+def _trainable_parts(model: Z3DModel) -> nn.Module:
+    return nn.ModuleDict({"denoiser": model.denoiser, "standardizer": model.standardizer})
+
+
+def z3d_state_dict(model: Z3DModel) -> dict[str, torch.Tensor]:
+    """The denoiser and standardiser tensors (``denoiser.*``, ``standardizer.*``), CPU, contiguous."""
+    return {k: v.detach().cpu().contiguous() for k, v in _trainable_parts(model).state_dict().items()}
+
+
+def load_z3d_weights(model: Z3DModel, path: str | Path) -> None:
+    """Strictly load ``denoiser.*`` + ``standardizer.*`` from a ``model.safetensors`` into ``model``."""
+    load_state_dict_into(_trainable_parts(model), read_state_dict(path), source=str(path))
+
+
+def read_pipeline_config(directory: str | Path) -> tuple[Z3DConfig, PreprocessConfig, dict[str, Any]]:
+    """Read ``config.json`` of a saved pipeline (no weights): ``(config, preprocess, metadata)``.
+
+    Raises:
+        FileNotFoundError: the directory, its config, weights or backbone is missing.
+        ValueError: the config is malformed (naming the file and field).
+    """
+    directory = Path(directory)
+    for needed in (directory / CONFIG_NAME, directory / WEIGHTS_NAME, directory / BACKBONE_DIR / CONFIG_NAME):
+        if not needed.is_file():
+            raise FileNotFoundError(f"{needed}: missing (not a saved Z3D pipeline directory?)")
+    path = directory / CONFIG_NAME
+    try:
+        payload = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: not valid JSON ({err})") from err
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise ValueError(f"{path}: field 'format' must be {FORMAT!r}")
+    for key in ("z3d", "preprocess"):
+        if key not in payload:
+            raise ValueError(f"{path}: missing field {key!r}")
+    config = config_from_dict(Z3DConfig, payload["z3d"], where=f"{path}:z3d")
+    preprocess = config_from_dict(PreprocessConfig, payload["preprocess"], where=f"{path}:preprocess")
+    return config, preprocess, dict(payload.get("metadata") or {})
+
+
+# -- inputs --------------------------------------------------------------------------------------
+ImageInput = str | Path | Image.Image
+
+
+def read_source_images(images: Sequence[ImageInput], *, field: str = "images") -> list[Image.Image]:
+    """Open (and fully decode) every source image; all must exist, decode and share one size.
+
+    Raises:
+        FileNotFoundError / ValueError: naming ``field[i]`` and the file.
+    """
+    if len(images) == 0:
+        raise ValueError(f"{field}: no source images given")
+    pils: list[Image.Image] = []
+    labels: list[str] = []
+    for idx, item in enumerate(images):
+        if isinstance(item, Image.Image):
+            pils.append(item)
+            labels.append(f"{field}[{idx}]")
+            continue
+        path = Path(item)
+        labels.append(f"{field}[{idx}] ({path})")
+        if not path.is_file():
+            raise FileNotFoundError(f"{field}[{idx}]: {path}: image file not found")
+        try:
+            with Image.open(path) as img:
+                img.load()
+                pils.append(img.copy())
+        except Exception as err:  # PIL raises many types for corrupt files
+            raise ValueError(
+                f"{field}[{idx}]: {path}: cannot read image ({type(err).__name__}: {err})"
+            ) from err
+    first = pils[0].size
+    for idx, img in enumerate(pils):
+        if img.size != first:
+            raise ValueError(
+                f"{labels[idx]}: size {img.size[0]}x{img.size[1]} differs from {labels[0]} {first[0]}x{first[1]}; "
+                "all source images must have the same size"
+            )
+    return pils
+
+
+def backbone_patch_size(directory: str | Path) -> int:
+    """The patch size of a saved backbone, read from its ``config.json`` (no weights)."""
+    from z3d.backbones.checkpoint import read_backbone_config
+    from z3d.backbones.registry import get_spec
+
+    arch, config = read_backbone_config(directory)
+    try:
+        return int(config.aggregator.image_encoder.patch_size)
+    except AttributeError:
+        with torch.device("meta"):
+            return int(get_spec(arch).model_cls(config).patch_size)
+
+
+# -- the pipeline -------------------------------------------------------------------------------
+
+
+class Z3DPipeline:
+    """Novel depth synthesis with a trained Z3D model.
+
+    Args:
+        model: the Z3D model (frozen backbone + denoiser + standardiser).
+        preprocess: how images are resized for the backbone.
+        mixed_precision: ``auto`` runs the backbone and denoiser in bf16 autocast where the
+            device has fast bf16 (:func:`z3d.utils.runtime.bf16_supported`); ``no`` keeps fp32.
+            The DPT head always decodes in fp32.
+        metadata: free-form provenance saved with the pipeline (e.g. the training config).
+    """
+
+    def __init__(
+        self,
+        model: Z3DModel,
+        *,
+        preprocess: PreprocessConfig | None = None,
+        mixed_precision: Precision = "auto",
+        metadata: dict[str, Any] | None = None,
+    ) -> None:
+        if mixed_precision not in ("auto", "no", "bf16"):
+            raise ValueError(f"mixed_precision: {mixed_precision!r} is not one of ('auto', 'no', 'bf16')")
+        self.model = model.eval()
+        self.preprocess = preprocess or PreprocessConfig()
+        if self.preprocess.target_size % model.backbone.patch_size:
+            raise ValueError(
+                f"preprocess.target_size {self.preprocess.target_size} is not a multiple of the "
+                f"backbone's patch size {model.backbone.patch_size}"
+            )
+        self.mixed_precision = mixed_precision
+        self.metadata = dict(metadata or {})
+
+    @property
+    def device(self) -> torch.device:
+        return self.model.standardizer.mean.device
+
+    # -- persistence ---------------------------------------------------------------------------
+    @classmethod
+    def from_pretrained(
+        cls,
+        directory: str | Path,
+        *,
+        device: torch.device | str = "cpu",
+        mixed_precision: Precision = "auto",
+    ) -> Z3DPipeline:
+        """Load a pipeline saved by :meth:`save_pretrained` (all weights loaded strictly)."""
+        directory = Path(directory)
+        config, preprocess, metadata = read_pipeline_config(directory)
+        backbone = load_pretrained(directory / BACKBONE_DIR, device="cpu")
+        with torch.random.fork_rng(devices=[]):  # the throwaway random init leaves global RNG alone
+            model = Z3DModel(config, backbone)
+        load_z3d_weights(model, directory / WEIGHTS_NAME)
+        return cls(
+            model.to(device), preprocess=preprocess, mixed_precision=mixed_precision, metadata=metadata
+        )
+
+    def save_pretrained(self, directory: str | Path) -> Path:
+        """Write ``config.json``, ``model.safetensors`` and ``backbone/`` atomically."""
+        from safetensors.torch import save_file
+
+        directory = Path(directory)
+        payload = {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "z3d": config_to_dict(self.model.config),
+            "preprocess": config_to_dict(self.preprocess),
+            "metadata": self.metadata,
+        }
+        with atomic_dir(directory) as tmp:
+            save_file(z3d_state_dict(self.model), str(tmp / WEIGHTS_NAME), metadata={"format": FORMAT})
+            (tmp / CONFIG_NAME).write_text(json.dumps(payload, indent=2) + "\n")
+            save_backbone(self.model.backbone, tmp / BACKBONE_DIR, arch=self.model.config.backbone_arch)
+        return directory
+
+    # -- inputs --------------------------------------------------------------------------------
+    def _load_images(
+        self, images: Sequence[ImageInput] | torch.Tensor
+    ) -> tuple[torch.Tensor, tuple[int, int]]:
+        """Preprocessed sources ``[S, 3, H', W']`` and their original ``(W, H)``."""
+        patch = self.model.backbone.patch_size
+        if isinstance(images, torch.Tensor):
+            if images.ndim != 4 or images.shape[1] != 3:
+                raise ValueError(f"images: expected a [S, 3, H, W] tensor, got shape {tuple(images.shape)}")
+            if images.shape[-1] % patch or images.shape[-2] % patch:
+                raise ValueError(
+                    f"images: tensor input is used as is; H, W {tuple(images.shape[-2:])} must be "
+                    f"multiples of the patch size {patch} (or pass file paths / PIL images)"
+                )
+            validate_finite(images, field="images")
+            return images.float(), (int(images.shape[-1]), int(images.shape[-2]))
+        pils = read_source_images(images)
+        sizes = [p.size for p in pils]
+        pre = self.preprocess
+        tensor = preprocess_images(pils, mode=pre.mode, target_size=pre.target_size, patch_size=patch)
+        return tensor, sizes[0]
+
+    def _target_intrinsics(
+        self,
+        targets_K: torch.Tensor,
+        sizes: list[tuple[int, int]],
+        out_size: tuple[int, int],
+        *,
+        is_tensor_input: bool,
+    ) -> torch.Tensor:
+        """Every target's K on the output grid; raises when a target would land on another grid."""
+        if is_tensor_input:
+            for idx, size in enumerate(sizes):
+                if (size[1], size[0]) != out_size:
+                    raise ValueError(
+                        f"targets_image_size[{idx}]: {size[0]}x{size[1]} must equal the tensor images' "
+                        f"{out_size[1]}x{out_size[0]} (tensor input is not resized)"
+                    )
+            return targets_K.clone()
+        pre, patch = self.preprocess, self.model.backbone.patch_size
+        out = []
+        for idx, size in enumerate(sizes):
+            K, grid = preprocess_intrinsics(
+                targets_K[idx], size, mode=pre.mode, target_size=pre.target_size, patch_size=patch
+            )
+            if grid != out_size:
+                raise ValueError(
+                    f"targets_image_size[{idx}]: a {size[0]}x{size[1]} target preprocesses to "
+                    f"{grid[1]}x{grid[0]}, the sources to {out_size[1]}x{out_size[0]}; targets need the "
+                    "sources' aspect ratio"
+                )
+            out.append(K)
+        return torch.stack(out)  # [S_tgt, 3, 3]
+
+    # -- scale (DECISIONS §5) -------------------------------------------------------------------
+    @staticmethod
+    def _resolve_scale(
+        *,
+        metric_scale: float | None,
+        source_depth: torch.Tensor | None,
+        source_cam_from_world: torch.Tensor | None,
+        pred_cam_from_world: torch.Tensor,
+        median_3dfm: float,
+    ) -> tuple[float, ScaleSource]:
+        """Caller units per 3DFM unit, and which input decided it."""
+        if metric_scale is not None:
+            return metric_scale / median_3dfm, "metric_scale"
+        if source_depth is not None:
+            d0 = source_depth[0]
+            values = d0[torch.isfinite(d0) & (d0 > 0)]
+            if values.numel() == 0:
+                raise ValueError("source_depth[0]: no valid (finite, > 0) depth to set the scale")
+            return float(values.median()) / median_3dfm, "source_depth"
+        if source_cam_from_world is not None and source_cam_from_world.shape[0] >= 2:
+            user = camera_centers(source_cam_from_world.double())  # [S_src, 3]
+            pred = camera_centers(pred_cam_from_world.double())
+            try:
+                s, _R, _t = similarity_fit(user, pred)  # pred ≈ s R user + t
+            except ValueError:
+                s = None  # coincident centres (pure rotation): the fit has no scale
+            if s is not None and float(s) > 0:
+                return 1.0 / float(s), "source_poses"
+        return 1.0, "3dfm"
+
+    # -- the call ----------------------------------------------------------------------------
+    def _autocast(self):
+        device = self.device
+        use_bf16 = self.mixed_precision == "bf16" or (
+            self.mixed_precision == "auto" and bf16_supported(device)
+        )
+        return torch.autocast(device.type, dtype=torch.bfloat16) if use_bf16 else nullcontext()
+
+    @torch.no_grad()
+    def __call__(
+        self,
+        images: Sequence[ImageInput] | torch.Tensor,
+        *,
+        targets_cam_from_world: torch.Tensor,
+        targets_K: torch.Tensor,
+        targets_image_size: Sequence[tuple[int, int]] | tuple[int, int] | None = None,
+        source_cam_from_world: torch.Tensor | None = None,
+        source_depth: torch.Tensor | None = None,
+        metric_scale: float | None = None,
+        num_steps: int = 50,
+        num_samples: int = 1,
+        seed: int = 0,
+    ) -> Z3DPrediction:
+        """Synthesise depth at every target camera.
+
+        Args:
+            images: source images (paths or PIL; source 0 first), all of one size; or a
+                ``[S_src, 3, H, W]`` tensor in [0, 1] already at the backbone's resolution.
+            targets_cam_from_world: target poses (OpenCV, world -> camera). With
+                ``source_cam_from_world`` they are in that world; without it they are in
+                source 0's camera frame (source 0 = identity) and the 3DFM's units unless a
+                ``metric_scale`` / ``source_depth`` is given.
+            targets_K: target intrinsics in pixels of ``targets_image_size``.
+            targets_image_size: ``(W, H)`` per target (or one for all); default: the sources'.
+            source_cam_from_world: optional poses of every source view, same world as the targets.
+            source_depth: optional metric depth of the sources (only source 0's median is used).
+            metric_scale: optional median z-depth of source 0 in the caller's units.
+            num_steps: Euler steps.
+            num_samples: independent samples; > 1 also gives the per-pixel std.
+            seed: the noise seed (samples are reproducible per seed and device).
+
+        Returns:
+            A :class:`Z3DPrediction`.
+
+        Shapes:
+            targets_cam_from_world [S_tgt, 4, 4], targets_K [S_tgt, 3, 3],
+            source_cam_from_world [S_src, 4, 4], source_depth [S_src, H, W].
+        """
+        tgt_pose, tgt_K, src_pose, src_depth = _validate_call(
+            targets_cam_from_world, targets_K, source_cam_from_world, source_depth, metric_scale,
+            num_steps=num_steps, num_samples=num_samples,
+        )  # fmt: skip
+        src_images, orig_size = self._load_images(images)
+        num_src = src_images.shape[0]
+        if src_pose is not None and src_pose.shape[0] != num_src:
+            raise ValueError(f"source_cam_from_world: {src_pose.shape[0]} poses for {num_src} source images")
+        sizes = _expand_sizes(targets_image_size, orig_size, tgt_pose.shape[0])
+        out_size = (int(src_images.shape[-2]), int(src_images.shape[-1]))
+        K_out = self._target_intrinsics(
+            tgt_K, sizes, out_size, is_tensor_input=isinstance(images, torch.Tensor)
+        )  # [S_tgt, 3, 3]
+        return self._run(
+            src_images, tgt_pose, K_out, src_pose, src_depth, metric_scale,
+            num_steps=num_steps, num_samples=num_samples, seed=seed,
+        )  # fmt: skip
+
+    def _run(
+        self,
+        src_images: torch.Tensor,
+        tgt_pose: torch.Tensor,
+        K_out: torch.Tensor,
+        src_pose: torch.Tensor | None,
+        src_depth: torch.Tensor | None,
+        metric_scale: float | None,
+        *,
+        num_steps: int,
+        num_samples: int,
+        seed: int,
+    ) -> Z3DPrediction:
+        from z3d.diffusion.sampling import sample_tokens
+
+        model, device = self.model, self.device
+        backbone = model.backbone
+        with self._autocast():
+            tokens = backbone.encode(src_images[None].to(device))
+        taps = [t.float() for t in tokens.patch_taps()]  # L x [1, S_src, P, C]
+        grid = tokens.grid
+        cams = backbone.predict_cameras(tokens)
+        src_pred = backbone.decode_depth(taps, grid=grid)  # depth in the 3DFM's units
+        d0 = src_pred.depth[0, 0]
+        median_3dfm = float(d0[torch.isfinite(d0) & (d0 > 0)].median())
+        scale, scale_source = self._resolve_scale(
+            metric_scale=metric_scale,
+            source_depth=src_depth,
+            source_cam_from_world=src_pose,
+            pred_cam_from_world=cams.cam_from_world[0].cpu(),
+            median_3dfm=median_3dfm,
+        )
+        src0 = src_pose[0] if src_pose is not None else torch.eye(4, dtype=torch.float64)
+        pose_scale = torch.tensor([scale * median_3dfm], dtype=torch.float64)  # source 0's median depth
+        pose12 = relative_pose12(src0[None], tgt_pose[None], pose_scale).to(device)  # [1, S_tgt, 12]
+        S_tgt, P, C = tgt_pose.shape[0], grid[0] * grid[1], model.config.dit.in_dim
+        # Noise is drawn on the CPU so that a seed gives the same samples on every device.
+        gen = torch.Generator().manual_seed(seed)
+        noise = torch.randn(num_samples, S_tgt, P, C, generator=gen).to(device)
+        reps = [t.expand(num_samples, *t.shape[1:]) for t in taps]  # L x [N, S_src, P, C]
+        with self._autocast():
+            x0 = sample_tokens(
+                model.denoiser,
+                sources=reps,
+                pose12=pose12.expand(num_samples, -1, -1),
+                grid=grid,
+                config=model.config.flow,
+                noise=noise,
+                num_steps=num_steps,
+            )
+        target_tokens = model.standardizer.denormalize(x0.float())  # [N, S_tgt, P, C]
+        decoded = model.decode(target_tokens, grid=grid, sources=reps)
+        samples = decoded.depth.float().cpu() * scale  # [N, S_tgt, H, W]
+        src_K = cams.K[0].float().cpu().clone()
+        src_K[:, :2, 2] -= 0.5  # VGGT's principal point (W/2, H/2) -> integer pixel centres
+        src_cams = cams.cam_from_world[0].float().cpu().clone()
+        src_cams[:, :3, 3] *= scale
+        return Z3DPrediction(
+            depth=samples.mean(dim=0),
+            depth_std=samples.std(dim=0, correction=0) if num_samples > 1 else None,
+            depth_samples=samples,
+            depth_conf=decoded.conf.float().cpu().mean(dim=0),
+            targets_K=K_out.float(),
+            targets_cam_from_world=tgt_pose.float(),
+            source_depth=src_pred.depth[0].float().cpu() * scale,
+            source_depth_conf=src_pred.conf[0].float().cpu(),
+            source_cam_from_world=src_cams,
+            source_K=src_K,
+            scale=float(scale),
+            scale_source=scale_source,
+            image_size=(int(samples.shape[-2]), int(samples.shape[-1])),
+        )
+
+
+def _as_tensor(x: Any, field: str) -> torch.Tensor:
+    try:
+        return torch.as_tensor(x, dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise ValueError(f"{field}: not a numeric array ({err})") from err
+
+
+def _validate_call(
+    targets_cam_from_world: Any,
+    targets_K: Any,
+    source_cam_from_world: Any,
+    source_depth: Any,
+    metric_scale: float | None,
+    *,
+    num_steps: int,
+    num_samples: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+    """Check every non-image input; returns them as float64 tensors (depth float32)."""
+    tgt_pose = _as_tensor(targets_cam_from_world, "targets_cam_from_world")
+    tgt_K = _as_tensor(targets_K, "targets_K")
+    if tgt_pose.ndim != 3 or tuple(tgt_pose.shape[1:]) != (4, 4) or tgt_pose.shape[0] < 1:
+        raise ValueError(f"targets_cam_from_world: expected [S_tgt, 4, 4], got {tuple(tgt_pose.shape)}")
+    if tuple(tgt_K.shape) != (tgt_pose.shape[0], 3, 3):
+        raise ValueError(
+            f"targets_K: expected [{tgt_pose.shape[0]}, 3, 3] (one per target pose), got {tuple(tgt_K.shape)}"
+        )
+    validate_cam_from_world(tgt_pose, field="targets_cam_from_world")
+    validate_intrinsics(tgt_K, field="targets_K")
+    src_pose = None
+    if source_cam_from_world is not None:
+        src_pose = _as_tensor(source_cam_from_world, "source_cam_from_world")
+        if src_pose.ndim != 3 or tuple(src_pose.shape[1:]) != (4, 4):
+            raise ValueError(f"source_cam_from_world: expected [S_src, 4, 4], got {tuple(src_pose.shape)}")
+        validate_cam_from_world(src_pose, field="source_cam_from_world")
+    src_depth = None
+    if source_depth is not None:
+        src_depth = torch.as_tensor(source_depth, dtype=torch.float32)
+        if src_depth.ndim != 3:
+            raise ValueError(f"source_depth: expected [S_src, H, W], got {tuple(src_depth.shape)}")
+    if metric_scale is not None and not (float(metric_scale) > 0 and float(metric_scale) < float("inf")):
+        raise ValueError(f"metric_scale: must be a finite positive number, got {metric_scale}")
+    if num_steps < 1 or num_samples < 1:
+        raise ValueError(f"num_steps, num_samples: must be >= 1, got {num_steps}, {num_samples}")
+    return tgt_pose, tgt_K, src_pose, src_depth
+
+
+def _expand_sizes(
+    sizes: Sequence[tuple[int, int]] | tuple[int, int] | None, default: tuple[int, int], count: int
+) -> list[tuple[int, int]]:
+    if sizes is None:
+        return [default] * count
+    if len(sizes) == 2 and all(isinstance(v, int) for v in sizes):
+        return [(int(sizes[0]), int(sizes[1]))] * count  # type: ignore[arg-type]
+    out = [(int(w), int(h)) for w, h in sizes]  # type: ignore[misc]
+    if len(out) != count:
+        raise ValueError(f"targets_image_size: {len(out)} sizes for {count} targets")
+    for idx, (w, h) in enumerate(out):
+        if w < 1 or h < 1:
+            raise ValueError(f"targets_image_size[{idx}]: width and height must be >= 1, got {w}x{h}")
+    return out

@@ -1,0 +1,542 @@
+"""Training Z3D with the shared loop (paper §3.2–3.3, supplement Tab. 2; DECISIONS §1–8).
+
+Per batch: the source patch tokens at every DPT tap (sources encoded alone) condition the
+denoiser; the target tokens at ``target_tap`` (encoded jointly after the sources) are the
+clean signal; the target poses relative to source 0 are scaled by the ground-truth median
+depth of source 0 (DECISIONS §5); one generator per sample, seeded by the run seed and the
+sample's stream position, draws σ and ε, so the loss does not depend on the process layout.
+
+Tokens come from the frozen backbone on the fly, or from a feature cache written by
+``z3d features`` (:mod:`z3d.train.features`). The token standardiser is calibrated on the
+target tokens of a calibration set before training and is saved with the weights. Stage 1
+trains 1 -> 1; stage 2 trains 2 -> 4 starting from the stage-1 weights (``init``).
+
+Only the denoiser and the standardiser are in the trained module's ``state_dict`` (so
+checkpoints, EMA and DDP never carry the 3DFM); the backbone rides along outside the module
+tree.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import Dataset
+
+from z3d.diffusion.dit import dit_tiny, dit_vggt_1b
+from z3d.model import Z3DConfig, Z3DModel, relative_pose12
+from z3d.train.features import CachedFeatures, FeatureCache, encode_features, source0_depth_scale
+from z3d.train.loop import TrainConfig, TrainResult, train
+from z3d.train.optim import OptimConfig
+from z3d.train.sampler import sample_generator
+from z3d.utils.config import config_to_dict
+
+log = logging.getLogger(__name__)
+RUN_CONFIG_NAME = "run_config.json"  # the run directory's resolved config (as every `z3d train` family)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Z3DDataConfig:
+    """Where the training samples come from.
+
+    Attributes:
+        root: dataset root holding ``<split>/<scene>/`` (``--data``); unused with ``features``.
+        split: split of the training samples.
+        val_split: split of the validation loss; skipped when absent on disk.
+        num_sources: source views per sample (stage 1: 1, stage 2: 2).
+        num_targets: target views per sample (stage 1: 1, stage 2: 4).
+        sequence_key: mined sequences to draw from (None: the setting's mined sequences).
+        overlap_range: co-visibility band of the targets (see ``SceneDataset``).
+        resolution: ``(H, W)`` the views are resized to; None keeps the stored size.
+        length: items per epoch (None: one per mined sequence).
+        seed: seed of the per-item generators.
+        features: a feature cache (``z3d features``) to train from instead of the backbone.
+        val_features: a feature cache of the validation samples.
+    """
+
+    root: str | None = None
+    split: str = "train"
+    val_split: str | None = "test"
+    num_sources: int = 1
+    num_targets: int = 1
+    sequence_key: str | None = None
+    overlap_range: tuple[float, float] | None = None
+    resolution: tuple[int, int] | None = None
+    length: int | None = None
+    seed: int = 0
+    features: str | None = None
+    val_features: str | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class Z3DTrainConfig:
+    """Everything a Z3D training run needs (saved as the run's ``run_config.json``).
+
+    Attributes:
+        stage: 1 (1 -> 1 from scratch) or 2 (2 -> 4, started from stage-1 weights via ``init``).
+        model: the Z3D model; ``model.dit`` widths must equal the backbone's token dim.
+        data: the samples.
+        train: the loop's settings (per-device batch, steps, optimiser, EMA, precision).
+        backbone: z3d directory of the frozen 3DFM (``--backbone``).
+        init: a saved Z3D pipeline (or a run directory with ``model/``) to start from.
+        effective_batch: when set, ``train.grad_accum`` is derived so that
+            per-device batch x processes x accumulation equals it (DECISIONS §8).
+        calibration_samples: training samples whose target tokens set the standardiser.
+        recalibrate_on_init: recalibrate instead of keeping ``init``'s statistics.
+    """
+
+    stage: Literal[1, 2] = 1
+    model: Z3DConfig
+    data: Z3DDataConfig = field(default_factory=Z3DDataConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    backbone: str | None = None
+    init: str | None = None
+    effective_batch: int | None = None
+    calibration_samples: int = 64
+    recalibrate_on_init: bool = False
+
+    def __post_init__(self) -> None:
+        if self.stage not in (1, 2):
+            raise ValueError(f"Z3DTrainConfig.stage: must be 1 or 2, got {self.stage!r}")
+        if self.calibration_samples < 1:
+            raise ValueError(
+                f"Z3DTrainConfig.calibration_samples: must be >= 1, got {self.calibration_samples}"
+            )
+        if self.effective_batch is not None and self.effective_batch < 1:
+            raise ValueError(f"Z3DTrainConfig.effective_batch: must be >= 1, got {self.effective_batch}")
+
+
+# -- presets ---------------------------------------------------------------------------------
+def z3d_toy_stage1(*, token_dim: int = 192, num_taps: int = 4) -> Z3DTrainConfig:
+    """Toy world, stage 1 (1 -> 1): DiT width = the toy backbone's token dim, 4 blocks, 4 heads.
+
+    EMA 0.998 (half-life ≈ 350 steps) instead of 0.9995, so the exported average of a
+    few-thousand-step run is not dominated by its first steps.
+    """
+    dit = replace(dit_tiny(token_dim, depth=4, num_heads=4), num_taps=num_taps)
+    return Z3DTrainConfig(
+        stage=1,
+        model=Z3DConfig(backbone_arch="vggt_toy", dit=dit),
+        data=Z3DDataConfig(num_sources=1, num_targets=1, resolution=(112, 112)),
+        train=TrainConfig(
+            steps=4000, batch_size=16, ema_decay=0.998, log_every=20, val_every=500, ckpt_every=500
+        ),
+    )
+
+
+def z3d_toy_stage2(*, token_dim: int = 192, num_taps: int = 4) -> Z3DTrainConfig:
+    """Toy world, stage 2 (2 -> 4), started from stage 1 (pass ``--init``)."""
+    base = z3d_toy_stage1(token_dim=token_dim, num_taps=num_taps)
+    return replace(
+        base,
+        stage=2,
+        data=replace(base.data, num_sources=2, num_targets=4),
+        train=replace(base.train, steps=4000, batch_size=4),
+    )
+
+
+def z3d_vggt1b_stage1(*, token_dim: int = 2048, num_taps: int = 4) -> Z3DTrainConfig:
+    """VGGT-1B, stage 1: 1 -> 1 at 518², effective batch 128, 98k steps (supplement Tab. 2).
+
+    AdamW (0.9, 0.95), lr 2e-4, no weight decay, warm-up 10 %, constant to 30 %, linear
+    decay to 0; grad clip 1.0; EMA 0.9995; bf16 autocast; activation checkpointing.
+    """
+    if token_dim != 2048:
+        raise ValueError(f"z3d_vggt1b_stage1: VGGT-1B tokens are 2048-d, the backbone has {token_dim}")
+    dit = replace(dit_vggt_1b(), num_taps=num_taps, activation_checkpointing=True)
+    return Z3DTrainConfig(
+        stage=1,
+        model=Z3DConfig(backbone_arch="vggt_1b", dit=dit),
+        data=Z3DDataConfig(num_sources=1, num_targets=1, resolution=(518, 518)),
+        train=TrainConfig(
+            steps=98_000,
+            batch_size=16,
+            optim=OptimConfig(lr=2e-4, betas=(0.9, 0.95), weight_decay=0.0, grad_clip=1.0),
+            ema_decay=0.9995,
+            mixed_precision="auto",
+            log_every=50,
+            val_every=2000,
+            ckpt_every=2000,
+            num_workers=8,
+        ),
+        effective_batch=128,
+        calibration_samples=256,
+    )
+
+
+def z3d_vggt1b_stage2(*, token_dim: int = 2048, num_taps: int = 4) -> Z3DTrainConfig:
+    """VGGT-1B, stage 2: 2 -> 4, effective batch 32, 156k steps, from the stage-1 weights."""
+    base = z3d_vggt1b_stage1(token_dim=token_dim, num_taps=num_taps)
+    return replace(
+        base,
+        stage=2,
+        data=replace(base.data, num_sources=2, num_targets=4),
+        train=replace(base.train, steps=156_000, batch_size=4),
+        effective_batch=32,
+    )
+
+
+Z3D_PRESETS = {
+    "toy": {1: z3d_toy_stage1, 2: z3d_toy_stage2},
+    "vggt1b": {1: z3d_vggt1b_stage1, 2: z3d_vggt1b_stage2},
+}
+
+
+# -- the trained module ----------------------------------------------------------------------
+class _Outside:
+    """Holds a module outside its owner's module tree: not in ``state_dict``, not deep-copied.
+
+    The frozen 3DFM must not enter checkpoints, EMA copies or DDP's parameter sync; the loop
+    deep-copies the trained module for export, which must not duplicate a 1 B-parameter backbone.
+    """
+
+    def __init__(self, module: Z3DModel) -> None:
+        self.module = module
+
+    def __deepcopy__(self, memo: dict) -> _Outside:
+        return self
+
+
+@dataclass(frozen=True, kw_only=True)
+class Z3DBatch:
+    """A training batch: images (on-the-fly features) or cached tokens, plus cameras and scale.
+
+    Shapes:
+        cam_from_world_src0 [B, 4, 4]; cam_from_world_tgt [B, S_tgt, 4, 4]; depth_scale [B];
+        source_images [B, S_src, 3, H, W]; target_images [B, S_tgt, 3, H, W];
+        source_taps L x [B, S_src, P, C]; target_tokens [B, S_tgt, P, C].
+    """
+
+    positions: tuple[int, ...]
+    cam_from_world_src0: torch.Tensor
+    cam_from_world_tgt: torch.Tensor
+    depth_scale: torch.Tensor
+    source_images: torch.Tensor | None = None
+    target_images: torch.Tensor | None = None
+    source_taps: tuple[torch.Tensor, ...] | None = None
+    target_tokens: torch.Tensor | None = None
+    grid: tuple[int, int] | None = None
+
+
+class Z3DTrainModule(nn.Module):
+    """The trainable part of a :class:`Z3DModel` (denoiser + standardiser) with its flow loss.
+
+    ``forward`` goes through this module so that DDP sees every training forward.
+    """
+
+    def __init__(self, model: Z3DModel) -> None:
+        super().__init__()
+        self.denoiser = model.denoiser
+        self.standardizer = model.standardizer
+        self._outside = _Outside(model)
+
+    @property
+    def z3d(self) -> Z3DModel:
+        return self._outside.module
+
+    def forward(self, batch: Z3DBatch, generators: list[torch.Generator]) -> torch.Tensor:
+        """Velocity MSE of one batch (one generator per sample)."""
+        z3d, device = self.z3d, self.standardizer.mean.device
+        if batch.source_taps is None:
+            backbone = z3d.backbone
+            if next(backbone.parameters()).device != device:
+                backbone.to(device)
+            taps, tokens, grid = encode_features(
+                backbone, batch.source_images.to(device), batch.target_images.to(device)
+            )
+        else:
+            taps = tuple(t.to(device) for t in batch.source_taps)
+            tokens, grid = batch.target_tokens.to(device), batch.grid
+        pose12 = relative_pose12(
+            batch.cam_from_world_src0.to(device),
+            batch.cam_from_world_tgt.to(device),
+            batch.depth_scale.to(device),
+        )  # [B, S_tgt, 12]
+        return z3d.flow_loss(list(taps), tokens, pose12, grid=grid, generators=generators)
+
+
+def _unwrap(model: nn.Module) -> nn.Module:
+    return getattr(model, "module", model)  # DistributedDataParallel keeps the model in .module
+
+
+def resolve_init_dir(path: str | Path) -> Path:
+    """A saved pipeline directory, given either it or a run directory holding ``model/``."""
+    path = Path(path)
+    if (path / "model" / "config.json").is_file() and not (path / "model.safetensors").is_file():
+        return path / "model"
+    return path
+
+
+# -- the task ---------------------------------------------------------------------------------
+class Z3DTask:
+    """:class:`~z3d.train.loop.TrainTask` of Z3D.
+
+    Args:
+        config: the run's configuration.
+        backbone: an already built 3DFM (tests); default: loaded from ``config.backbone``.
+        calibrate: calibrate the standardiser in ``build_model`` (skip when resuming: the
+            checkpoint restores the statistics).
+        device: where calibration runs (default: the current CUDA device, else CPU).
+    """
+
+    def __init__(
+        self,
+        config: Z3DTrainConfig,
+        *,
+        backbone: nn.Module | None = None,
+        calibrate: bool = True,
+        device: torch.device | str | None = None,
+    ) -> None:
+        if config.data.features is None and not config.data.root:
+            raise ValueError("data.root: no dataset directory given (pass --data DIR, or data.features)")
+        if backbone is None and not config.backbone:
+            raise ValueError("backbone: no 3DFM directory given (pass --backbone DIR)")
+        self.config = config
+        self._backbone = backbone
+        self._calibrate_enabled = calibrate
+        self._device = None if device is None else torch.device(device)
+        self._train_set: Dataset | None = None
+
+    # -- pieces ----------------------------------------------------------------------------
+    @property
+    def device(self) -> torch.device:
+        """Where calibration runs; resolved late, after accelerate has picked this process's GPU."""
+        if self._device is not None:
+            return self._device
+        return torch.device(f"cuda:{torch.cuda.current_device()}" if torch.cuda.is_available() else "cpu")
+
+    def load_backbone(self) -> nn.Module:
+        if self._backbone is None:
+            from z3d.backbones.checkpoint import load_backbone
+
+            self._backbone = load_backbone(self.config.backbone).eval().requires_grad_(False)
+        return self._backbone
+
+    def backbone_info(self) -> dict[str, Any]:
+        """What identifies the backbone (arch + config; checked against a feature cache)."""
+        backbone = self.load_backbone()
+        return {"arch": self.config.model.backbone_arch, "config": config_to_dict(backbone.config)}
+
+    def _scene_dataset(self, split: str) -> Dataset:
+        from z3d.data.dataset import SceneDataset
+
+        d = self.config.data
+        return SceneDataset(
+            d.root,  # type: ignore[arg-type]
+            split,
+            num_sources=d.num_sources,
+            num_targets=d.num_targets,
+            sequence_key=d.sequence_key,
+            overlap_range=d.overlap_range,
+            resolution=d.resolution,
+            seed=d.seed,
+            length=d.length,
+            load_ldi=False,
+        )
+
+    def _feature_cache(self, directory: str) -> FeatureCache:
+        cache, d = FeatureCache(directory), self.config.data
+        where = f"{directory}: feature cache"
+        if (cache.num_sources, cache.num_targets) != (d.num_sources, d.num_targets):
+            raise ValueError(
+                f"{where} is {cache.num_sources}to{cache.num_targets}, data is {d.num_sources}to{d.num_targets}"
+            )
+        if d.resolution is not None and tuple(cache.index.get("image_size", ())) != tuple(d.resolution):
+            raise ValueError(
+                f"{where} holds {cache.index.get('image_size')} images, data.resolution is {d.resolution}"
+            )
+        info = self.backbone_info()
+        if cache.backbone_info.get("config") != info["config"]:
+            raise ValueError(f"{where} was written with a different backbone than {self.config.backbone}")
+        return cache
+
+    # -- TrainTask -------------------------------------------------------------------------
+    def build_model(self) -> Z3DTrainModule:
+        cfg = self.config
+        backbone = self.load_backbone()
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(cfg.train.seed)  # the init is part of the run's seed
+            model = Z3DModel(cfg.model, backbone)
+        has_init = bool(cfg.init)
+        if has_init:
+            from z3d.pipeline import WEIGHTS_NAME, load_z3d_weights, read_pipeline_config
+
+            init_dir = resolve_init_dir(cfg.init)  # type: ignore[arg-type]
+            init_config, _, _ = read_pipeline_config(init_dir)
+            if init_config.dit != cfg.model.dit:
+                raise ValueError(f"init: {init_dir} has a different DiT config than this run's model.dit")
+            load_z3d_weights(model, init_dir / WEIGHTS_NAME)
+        if self._calibrate_enabled and (not has_init or cfg.recalibrate_on_init):
+            self.calibrate(model)
+        return Z3DTrainModule(model)
+
+    def train_dataset(self) -> Dataset:
+        if self._train_set is None:
+            d = self.config.data
+            self._train_set = self._feature_cache(d.features) if d.features else self._scene_dataset(d.split)
+        return self._train_set
+
+    def val_dataset(self) -> Dataset | None:
+        d = self.config.data
+        if d.features:
+            return self._feature_cache(d.val_features) if d.val_features else None
+        if d.val_split is None or not (Path(d.root) / d.val_split).is_dir():  # type: ignore[arg-type]
+            return None
+        try:
+            return self._scene_dataset(d.val_split)
+        except ValueError as err:  # e.g. unmined or empty validation scenes
+            log.warning("no validation loss: %s", err)
+            return None
+
+    def collate(self, items: list[tuple[Any, int]]) -> Z3DBatch:
+        positions = tuple(int(p) for _, p in items)
+        first = items[0][0]
+        if isinstance(first, CachedFeatures):
+            feats: list[CachedFeatures] = [it for it, _ in items]
+            return Z3DBatch(
+                positions=positions,
+                cam_from_world_src0=torch.stack([f.cam_from_world_src[0] for f in feats]),  # [B, 4, 4]
+                cam_from_world_tgt=torch.stack([f.cam_from_world_tgt for f in feats]),  # [B, S_tgt, 4, 4]
+                depth_scale=torch.stack([f.depth_scale for f in feats]),  # [B]
+                source_taps=tuple(
+                    torch.stack([f.source_taps[k] for f in feats]) for k in range(len(first.source_taps))
+                ),  # L x [B, S_src, P, C]
+                target_tokens=torch.stack([f.target_tokens for f in feats]),  # [B, S_tgt, P, C]
+                grid=first.grid,
+            )
+        from z3d.data.sample import collate
+
+        sample = collate([it for it, _ in items])
+        src, tgt = sample.sources, sample.targets
+        return Z3DBatch(
+            positions=positions,
+            cam_from_world_src0=src.cam_from_world[:, 0],
+            cam_from_world_tgt=tgt.cam_from_world,
+            depth_scale=source0_depth_scale(src.depth, src.valid),  # GT scale in training (DECISIONS §5)
+            source_images=src.images,
+            target_images=tgt.images,
+        )
+
+    def loss(
+        self, model: nn.Module, batch: Z3DBatch, *, seed: int
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        generators = [sample_generator(seed, p) for p in batch.positions]
+        loss = model(batch, generators)
+        return loss, {"flow_mse": loss.detach()}
+
+    def export(self, model: nn.Module, directory: Path) -> None:
+        """Save the (EMA) weights as a :class:`~z3d.pipeline.Z3DPipeline` directory."""
+        from z3d.pipeline import PreprocessConfig, Z3DPipeline
+
+        trained: Z3DTrainModule = _unwrap(model)  # type: ignore[assignment]
+        backbone = self.load_backbone()
+        with torch.random.fork_rng(devices=[]):
+            final = Z3DModel(self.config.model, backbone)
+        final.denoiser.load_state_dict(trained.denoiser.state_dict())
+        final.standardizer.load_state_dict(trained.standardizer.state_dict())
+        resolution = self.config.data.resolution
+        target_size = resolution[1] if resolution else _backbone_image_size(backbone)
+        metadata = {"training": {"stage": self.config.stage, "config": config_to_dict(self.config)}}
+        pipeline = Z3DPipeline(
+            final.cpu(), preprocess=PreprocessConfig(mode="crop", target_size=target_size), metadata=metadata
+        )
+        pipeline.save_pretrained(directory)
+
+    # -- calibration -------------------------------------------------------------------------
+    @torch.no_grad()
+    def calibrate(self, model: Z3DModel) -> None:
+        """Standardiser statistics from the target tokens of ``calibration_samples`` training samples.
+
+        The samples are the first ones of a seeded permutation of the training set, the same
+        in every process; tokens are computed in the precision training will use.
+        """
+        from z3d.data.sample import collate
+        from z3d.utils.runtime import bf16_supported
+
+        dataset = self.train_dataset()
+        count = min(self.config.calibration_samples, len(dataset))  # type: ignore[arg-type]
+        order = np.random.default_rng((self.config.train.seed, 7)).permutation(len(dataset))[:count]  # type: ignore[arg-type]
+        if isinstance(dataset, FeatureCache):
+            model.standardizer.calibrate(dataset.target_tokens(order.tolist()))
+            return
+        device = self.device
+        precision = self.config.train.mixed_precision
+        use_bf16 = precision == "bf16" or (precision == "auto" and bf16_supported(device))
+        backbone = model.backbone.to(device)
+        batches, chunk = [], 8
+        for start in range(0, count, chunk):
+            sample = collate([dataset[int(i)] for i in order[start : start + chunk]])
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16):
+                _, tokens, _ = encode_features(
+                    backbone, sample.sources.images.to(device), sample.targets.images.to(device)
+                )
+            batches.append(tokens.cpu())
+        model.standardizer.calibrate(batches)
+
+
+def _backbone_image_size(backbone: nn.Module) -> int:
+    """The backbone's native image size (VGGT-family: the DINOv2 ``img_size``)."""
+    try:
+        return int(backbone.config.aggregator.image_encoder.img_size)  # type: ignore[union-attr]
+    except AttributeError as err:
+        raise ValueError(
+            f"{type(backbone).__name__}: cannot read its image size; set data.resolution"
+        ) from err
+
+
+# -- running ----------------------------------------------------------------------------------
+def resolve_train_config(config: Z3DTrainConfig, *, num_processes: int) -> TrainConfig:
+    """The loop's settings, with ``grad_accum`` derived from ``effective_batch`` when set."""
+    tc = config.train
+    if config.effective_batch is None:
+        return tc
+    per_step = tc.batch_size * num_processes
+    if config.effective_batch % per_step:
+        raise ValueError(
+            f"effective_batch {config.effective_batch} is not a multiple of train.batch_size {tc.batch_size} "
+            f"x {num_processes} processes; set train.batch_size (--set train.batch_size=N)"
+        )
+    return replace(tc, grad_accum=config.effective_batch // per_step)
+
+
+def run_z3d_training(
+    config: Z3DTrainConfig,
+    *,
+    out_dir: str | Path,
+    resume: bool = False,
+    cpu: bool | None = None,
+    backbone: nn.Module | None = None,
+    on_step: Callable[[int, float], None] | None = None,
+) -> TrainResult:
+    """Write the run's ``run_config.json``, then train; ``--resume`` requires the same config.
+
+    Args:
+        config: the run.
+        out_dir: the run directory (checkpoints, logs, ``history.jsonl``, ``model/``).
+        resume: continue from the latest checkpoint in ``out_dir``.
+        cpu: force the CPU even when a GPU is present.
+        backbone: an already built 3DFM (tests).
+        on_step: ``(step, loss)`` callback (tests).
+    """
+    from z3d.utils.config import load_config, save_config
+
+    out_dir = Path(out_dir)
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    train_config = resolve_train_config(config, num_processes=world_size)
+    config_path = out_dir / RUN_CONFIG_NAME
+    has_checkpoint = resume and any((out_dir / "checkpoints").glob("step_????????"))
+    if resume and config_path.is_file():
+        previous = load_config(Z3DTrainConfig, config_path)
+        if previous != config:
+            raise ValueError(f"{config_path}: --resume with a different configuration than the run's own")
+    if int(os.environ.get("RANK", "0")) == 0:
+        save_config(config, config_path)
+    task = Z3DTask(config, backbone=backbone, calibrate=not has_checkpoint, device="cpu" if cpu else None)
+    return train(task, train_config, out_dir=out_dir, resume=resume, cpu=cpu, on_step=on_step)

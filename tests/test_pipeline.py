@@ -1,0 +1,232 @@
+"""Z3DPipeline: shapes, persistence, determinism, scale resolution (DECISIONS §5), K rescaling, errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from z3d.backbones.preprocess import preprocess_images
+from z3d.backbones.vggt import VGGT, vggt_toy_config
+from z3d.data.overlap import look_at
+from z3d.diffusion.dit import dit_tiny
+from z3d.model import Z3DConfig, Z3DModel
+from z3d.pipeline import PreprocessConfig, Z3DPipeline, preprocess_intrinsics, preprocessed_size
+
+
+def tiny_pipeline(seed: int = 0) -> Z3DPipeline:
+    """A random tiny Z3D whose denoiser is perturbed off its zero init (so poses matter)."""
+    gen = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    backbone = VGGT(vggt_toy_config(embed_dim=32, depth=4, num_heads=2, img_size=56))
+    model = Z3DModel(Z3DConfig(backbone_arch="vggt_toy", dit=dit_tiny(64, depth=1, num_heads=2)), backbone)
+    with torch.no_grad():
+        for p in model.denoiser.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=gen))
+    return Z3DPipeline(model, preprocess=PreprocessConfig(target_size=56), mixed_precision="no")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny models are dispatch-bound: one thread is as fast and never oversubscribes a shared runner."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+@pytest.fixture(scope="module")
+def pipe() -> Z3DPipeline:
+    return tiny_pipeline()
+
+
+@pytest.fixture(scope="module")
+def image_paths(tmp_path_factory) -> list:
+    d = tmp_path_factory.mktemp("images")
+    rng = np.random.default_rng(0)
+    paths = []
+    for i in range(2):
+        path = d / f"src{i}.png"
+        Image.fromarray(rng.integers(0, 255, (42, 56, 3), dtype=np.uint8)).save(path)
+        paths.append(path)
+    return paths
+
+
+def _cameras(num: int, *, scale: float = 1.0, offset: float = 0.0) -> torch.Tensor:
+    """``num`` cameras on an arc looking at the origin; translations in units of ``scale``."""
+    poses = []
+    for i in range(num):
+        a = 0.4 * i + offset
+        eye = np.array([np.cos(a), np.sin(a), 0.3]) * 2.0
+        poses.append(look_at(eye, np.zeros(3)))
+    T = torch.from_numpy(np.stack(poses))
+    T[:, :3, 3] *= scale
+    return T
+
+
+def _K(num: int, W: int = 56, H: int = 42) -> torch.Tensor:
+    K = torch.tensor(
+        [[40.0, 0.0, (W - 1) / 2], [0.0, 40.0, (H - 1) / 2], [0.0, 0.0, 1.0]], dtype=torch.float64
+    )
+    return K.expand(num, 3, 3).clone()
+
+
+def test_smoke(pipe, image_paths):
+    pred = pipe(image_paths[:1], targets_cam_from_world=_cameras(1), targets_K=_K(1), num_steps=2)
+    assert pred.depth.shape == (1, 42, 56) and torch.isfinite(pred.depth).all() and (pred.depth > 0).all()
+
+
+@pytest.mark.parametrize(("num_src", "num_tgt", "num_samples"), [(1, 1, 1), (2, 4, 3), (2, 3, 2)])
+def test_shapes(pipe, image_paths, num_src, num_tgt, num_samples):
+    pred = pipe(
+        image_paths[:num_src],
+        targets_cam_from_world=_cameras(num_tgt, offset=1.0),
+        targets_K=_K(num_tgt),
+        num_steps=2,
+        num_samples=num_samples,
+    )
+    H, W = pred.image_size
+    assert (H, W) == (42, 56)  # 56x42 sources: width 56, height round(42 / 14) * 14
+    assert pred.depth.shape == pred.depth_conf.shape == (num_tgt, H, W)
+    assert pred.depth_samples.shape == (num_samples, num_tgt, H, W)
+    assert pred.targets_K.shape == (num_tgt, 3, 3) and pred.targets_cam_from_world.shape == (num_tgt, 4, 4)
+    assert pred.source_depth.shape == pred.source_depth_conf.shape == (num_src, H, W)
+    assert pred.source_cam_from_world.shape == (num_src, 4, 4) and pred.source_K.shape == (num_src, 3, 3)
+    torch.testing.assert_close(pred.depth, pred.depth_samples.mean(dim=0))
+    if num_samples == 1:
+        assert pred.depth_std is None
+    else:
+        torch.testing.assert_close(pred.depth_std, pred.depth_samples.std(dim=0, correction=0))
+        assert float(pred.depth_std.mean()) > 0  # independent samples differ
+    assert pred.scale_source == "3dfm" and pred.scale == 1.0
+
+
+def test_seed_determinism(pipe, image_paths):
+    kw = dict(targets_cam_from_world=_cameras(2), targets_K=_K(2), num_steps=3)
+    a, b = pipe(image_paths, seed=3, **kw), pipe(image_paths, seed=3, **kw)
+    c = pipe(image_paths, seed=4, **kw)
+    torch.testing.assert_close(a.depth, b.depth, rtol=0, atol=0)
+    assert not torch.allclose(a.depth, c.depth)
+
+
+def test_config_roundtrip(pipe, image_paths, tmp_path):
+    pipe.save_pretrained(tmp_path / "pipe")
+    assert sorted(p.name for p in (tmp_path / "pipe").iterdir()) == [
+        "backbone",
+        "config.json",
+        "model.safetensors",
+    ]
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary leftovers
+    loaded = Z3DPipeline.from_pretrained(tmp_path / "pipe", mixed_precision="no")
+    assert loaded.model.config == pipe.model.config and loaded.preprocess == pipe.preprocess
+    kw = dict(targets_cam_from_world=_cameras(2), targets_K=_K(2), num_steps=2, num_samples=2)
+    torch.testing.assert_close(loaded(image_paths, **kw).depth, pipe(image_paths, **kw).depth, rtol=0, atol=0)
+
+
+def test_scale_order(pipe, image_paths):
+    src = _cameras(2, offset=-0.5)
+    kw = dict(targets_cam_from_world=_cameras(1), targets_K=_K(1), num_steps=1)
+    depth = torch.full((2, 42, 56), 3.0)
+    assert pipe(
+        image_paths, metric_scale=2.0, source_depth=depth, source_cam_from_world=src, **kw
+    ).scale_source == ("metric_scale")
+    assert (
+        pipe(image_paths, source_depth=depth, source_cam_from_world=src, **kw).scale_source == "source_depth"
+    )
+    assert pipe(image_paths, source_cam_from_world=src, **kw).scale_source == "source_poses"
+    assert pipe(image_paths[:1], source_cam_from_world=src[:1], **kw).scale_source == "3dfm"  # 1 pose: no fit
+
+
+def test_source_depth_sets_units(pipe, image_paths):
+    source_depth = torch.rand(2, 30, 40) * 4 + 1  # any resolution: only source 0's median is used
+    pred = pipe(
+        image_paths,
+        targets_cam_from_world=_cameras(1),
+        targets_K=_K(1),
+        source_depth=source_depth,
+        num_steps=1,
+    )
+    torch.testing.assert_close(pred.source_depth[0].flatten().median(), source_depth[0].flatten().median())
+
+
+@pytest.mark.parametrize("mode", ["metric_scale", "source_poses"])
+def test_depth_in_user_units(pipe, image_paths, mode):
+    """The same scene in units k times smaller gives depth exactly k times larger (same pose12)."""
+    k = 2.5
+    out = []
+    for unit in (1.0, k):
+        kw = dict(targets_cam_from_world=_cameras(2, scale=unit, offset=0.7), targets_K=_K(2), num_steps=3)
+        if mode == "metric_scale":
+            kw.update(metric_scale=1.7 * unit, source_cam_from_world=_cameras(2, scale=unit, offset=-0.4))
+        else:
+            kw.update(source_cam_from_world=_cameras(2, scale=unit, offset=-0.4))
+        pred = pipe(image_paths, **kw)
+        assert pred.scale_source == mode
+        out.append(pred)
+    torch.testing.assert_close(out[1].depth, k * out[0].depth, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(
+        out[1].source_cam_from_world[:, :3, 3], k * out[0].source_cam_from_world[:, :3, 3]
+    )
+
+
+def test_pose_conditioning_matters(pipe, image_paths):
+    kw = dict(targets_K=_K(1), num_steps=3, seed=1)
+    a = pipe(image_paths[:1], targets_cam_from_world=_cameras(1, offset=0.2), **kw).depth
+    b = pipe(image_paths[:1], targets_cam_from_world=_cameras(1, offset=1.2), **kw).depth
+    assert not torch.allclose(a, b)
+
+
+@pytest.mark.parametrize(
+    ("size", "mode"), [((56, 42), "crop"), ((40, 90), "crop"), ((90, 40), "pad"), ((40, 90), "pad")]
+)
+def test_preprocess_intrinsics_follow_the_pixels(size, mode):
+    """A bright pixel lands where the rescaled K says, and a centred K stays centred."""
+    W, H = size
+    u, v = 0.7 * (W - 1), 0.3 * (H - 1)
+    img = np.full((H, W, 3), 255, dtype=np.uint8)  # white, as the padding: only the dot is dark
+    img[round(v) - 1 : round(v) + 2, round(u) - 1 : round(u) + 2] = 0
+    out = preprocess_images([Image.fromarray(img)], mode=mode, target_size=56, patch_size=14)[
+        0, 0
+    ]  # [H', W']
+    K = torch.tensor([[30.0, 0, (W - 1) / 2], [0, 30.0, (H - 1) / 2], [0, 0, 1]], dtype=torch.float64)
+    K2, grid = preprocess_intrinsics(K, (W, H), mode=mode, target_size=56, patch_size=14)
+    assert grid == tuple(out.shape) == preprocessed_size((W, H), mode=mode, target_size=56, patch_size=14)
+    # Pixel (u, v) of the original maps through the same affine map as the principal point.
+    sx, sy = K2[0, 0] / K[0, 0], K2[1, 1] / K[1, 1]
+    u2, v2 = K2[0, 2] + (u - K[0, 2]) * sx, K2[1, 2] + (v - K[1, 2]) * sy
+    weights = (0.95 - out).clamp_min(0.0)
+    rows, cols = torch.meshgrid(torch.arange(out.shape[0]), torch.arange(out.shape[1]), indexing="ij")
+    centre = ((weights * cols).sum() / weights.sum(), (weights * rows).sum() / weights.sum())
+    assert abs(float(centre[0]) - float(u2)) < 0.6 and abs(float(centre[1]) - float(v2)) < 0.6
+    if mode == "crop" and H * 56 / W <= 56:
+        # no crop: a centred principal point stays centred up to the height rounding to 14 px
+        assert abs(float(K2[0, 2]) - (grid[1] - 1) / 2) < 1e-9
+
+
+def test_raises(pipe, image_paths, tmp_path):
+    good = dict(targets_cam_from_world=_cameras(1), targets_K=_K(1), num_steps=1)
+    bad_pose = _cameras(1)
+    bad_pose[0, :3, :3] *= 1.5
+    with pytest.raises(ValueError, match="targets_cam_from_world"):
+        pipe(image_paths, **{**good, "targets_cam_from_world": bad_pose})
+    nan_K = _K(1)
+    nan_K[0, 0, 2] = float("nan")
+    with pytest.raises(ValueError, match="targets_K"):
+        pipe(image_paths, **{**good, "targets_K": nan_K})
+    with pytest.raises(ValueError, match="targets_K"):
+        pipe(image_paths, **{**good, "targets_K": _K(2)})
+    with pytest.raises(ValueError, match="source_cam_from_world"):
+        pipe(image_paths, **good, source_cam_from_world=_cameras(1))
+    with pytest.raises(ValueError, match="metric_scale"):
+        pipe(image_paths, **good, metric_scale=-1.0)
+    other = tmp_path / "other.png"
+    Image.new("RGB", (40, 40)).save(other)
+    with pytest.raises(ValueError, match=r"images\[1\].*differs"):
+        pipe([image_paths[0], other], **good)
+    broken = tmp_path / "broken.jpg"
+    broken.write_bytes(b"not an image")
+    with pytest.raises(ValueError, match=r"images\[0\].*broken.jpg"):
+        pipe([broken], **good)
+    with pytest.raises(ValueError, match=r"targets_image_size\[0\].*aspect"):
+        pipe(image_paths, **good, targets_image_size=(56, 56))

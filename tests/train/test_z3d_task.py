@@ -1,0 +1,396 @@
+"""Z3D training: loss falls end to end (then `z3d predict` runs), feature cache == on the fly,
+exact resume, 2-process equivalence, stage-2 init, presets and config overrides."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import typer
+from PIL import Image
+from typer.testing import CliRunner
+
+from z3d.backbones.checkpoint import save_pretrained
+from z3d.backbones.vggt import VGGT, vggt_toy_config
+from z3d.data.dataset import SceneDataset
+from z3d.data.mining import mine_scene
+from z3d.data.overlap import box_room_scene
+from z3d.data.scene import read_scene, write_scene
+from z3d.train.features import FeatureCache, encode_features
+from z3d.train.loop import TrainConfig
+from z3d.train.optim import OptimConfig
+from z3d.train.z3d_task import (
+    Z3DTask,
+    Z3DTrainConfig,
+    resolve_train_config,
+    run_z3d_training,
+    z3d_toy_stage1,
+    z3d_vggt1b_stage1,
+    z3d_vggt1b_stage2,
+)
+from z3d.utils.config import save_config
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny models are dispatch-bound: one thread is as fast and never oversubscribes a shared runner."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+def _cli(*commands) -> typer.Typer:
+    app = typer.Typer()
+    for name, fn in commands:
+        app.command(name)(fn)
+    return app
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory) -> dict[str, Path]:
+    """3 train + 1 test box-room scenes (56², mined), a random tiny VGGT and a 1to1 feature cache."""
+    from z3d.cli.train_z3d import features_command
+
+    root = tmp_path_factory.mktemp("z3d_toy")
+    for i in range(3):
+        mine_scene(
+            write_scene(box_room_scene(f"room{i}", num_views=8, height=56, width=56, seed=i), root / "data")
+        )
+    test_scene = box_room_scene("held_out", num_views=8, height=56, width=56, seed=11, split="test")
+    mine_scene(write_scene(test_scene, root / "data"))
+    torch.manual_seed(0)
+    backbone = VGGT(vggt_toy_config(embed_dim=32, depth=4, num_heads=2, img_size=56)).eval()
+    save_pretrained(backbone, root / "backbone", arch="vggt_toy")
+    app = _cli(("features", features_command), ("noop", lambda: None))
+    args = [
+        "features",
+        "--backbone",
+        str(root / "backbone"),
+        "--data",
+        str(root / "data"),
+        "--out",
+        str(root / "cache"),
+    ]
+    result = CliRunner().invoke(app, [*args, "--shard-size", "16", "--device", "cpu"])
+    assert result.exit_code == 0, result.output
+    return {"root": root, "data": root / "data", "backbone": root / "backbone", "cache": root / "cache"}
+
+
+def _config(toy, *, features: bool = True, **train) -> Z3DTrainConfig:
+    base = z3d_toy_stage1(token_dim=64)
+    tc = dict(
+        steps=12, batch_size=4, mixed_precision="no", log_every=5, val_every=0, ckpt_every=0, ema_decay=0.9,
+    )  # fmt: skip
+    tc.update(train)
+    tc["optim"] = OptimConfig(lr=tc.pop("lr", 2e-3))
+    return replace(
+        base,
+        backbone=str(toy["backbone"]),
+        model=replace(base.model, dit=replace(base.model.dit, depth=2, num_heads=2)),
+        data=replace(
+            base.data,
+            root=str(toy["data"]),
+            resolution=None,
+            features=str(toy["cache"]) if features else None,
+        ),
+        train=TrainConfig(**tc),
+        calibration_samples=16,
+    )
+
+
+def _losses(history) -> torch.Tensor:
+    return torch.tensor([v for _, v in history])
+
+
+# -- end to end ---------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def trained(toy) -> Path:
+    out = toy["root"] / "run_e2e"
+    config = _config(toy, steps=200, batch_size=8, val_every=100, val_batches=1, log_every=20, lr=3e-3)
+    config = replace(config, data=replace(config.data, val_features=str(toy["cache"])))
+    result = run_z3d_training(config, out_dir=out, cpu=True)
+    losses = _losses(result.history)
+    assert len(losses) == 200
+    start, end = float(losses[:30].mean()), float(losses[-30:].mean())
+    assert end < 0.7 * start, f"training loss fell only from {start:.3f} to {end:.3f}"
+    return out
+
+
+def test_train_end_to_end_then_predict(toy, trained, tmp_path):
+    from z3d.cli.predict import predict
+
+    assert (trained / "model" / "config.json").is_file() and (trained / "logs").is_dir()
+    assert json.loads((trained / "run_config.json").read_text())["config"]["train"]["steps"] == 200
+    scene = read_scene(toy["data"] / "test" / "held_out")
+    for i in range(2):
+        Image.fromarray(np.asarray(scene.images[i])).save(tmp_path / f"view{i}.png")
+    targets = {
+        "targets": [
+            {
+                "name": f"view{j}",
+                "cam_from_world": scene.cam_from_world[j].tolist(),
+                "K": scene.K[j].tolist(),
+                "width": 56,
+                "height": 56,
+            }
+            for j in (2, 3, 5)
+        ],  # fmt: skip
+        "sources": [
+            {"image": f"view{i}.png", "cam_from_world": scene.cam_from_world[i].tolist()} for i in range(2)
+        ],
+    }
+    (tmp_path / "targets.json").write_text(json.dumps(targets))
+    args = [
+        "--images",
+        str(tmp_path / "view0.png"),
+        str(tmp_path / "view1.png"),
+        "--targets",
+        str(tmp_path / "targets.json"),
+    ]
+    args += [
+        "--checkpoint",
+        str(trained / "model"),
+        "--out",
+        str(tmp_path / "pred"),
+        "--steps",
+        "8",
+        "--precision",
+        "no",
+    ]
+    result = CliRunner().invoke(_cli(("predict", predict), ("noop", lambda: None)), ["predict", *args])
+    assert result.exit_code == 0, result.output
+    manifest = json.loads((tmp_path / "pred" / "predictions.json").read_text())
+    assert manifest["scale_source"] == "source_poses"
+    assert [t["name"] for t in manifest["targets"]] == ["view2", "view3", "view5"]
+    depth = np.load(tmp_path / "pred" / "view2_depth.npy")
+    assert (
+        depth.shape == (56, 56)
+        and depth.dtype == np.float32
+        and np.isfinite(depth).all()
+        and (depth > 0).all()
+    )
+
+
+def test_stage2_starts_from_stage1(toy, trained):
+    from z3d.pipeline import Z3DPipeline
+
+    stage1 = Z3DPipeline.from_pretrained(trained / "model", mixed_precision="no").model
+    base = _config(toy, features=False, steps=2, batch_size=2)
+    config = replace(base, stage=2, init=str(trained), data=replace(base.data, num_sources=2, num_targets=4))
+    task = Z3DTask(config, device="cpu")
+    module = task.build_model()
+    reference = stage1.denoiser.state_dict()
+    for name, value in module.denoiser.state_dict().items():
+        torch.testing.assert_close(value, reference[name], rtol=0, atol=0)
+    torch.testing.assert_close(module.standardizer.std, stage1.standardizer.std)  # kept, not recalibrated
+    batch = task.collate([(task.train_dataset()[i], i) for i in range(2)])
+    assert batch.target_images.shape[1] == 4
+    loss, _ = task.loss(module, batch, seed=0)
+    assert torch.isfinite(loss)
+
+
+# -- features, resume, processes -----------------------------------------------------------------
+def test_feature_cache_matches_backbone(toy):
+    cache = FeatureCache(toy["cache"])
+    dataset = SceneDataset(toy["data"], "train", num_sources=1, num_targets=1, load_ldi=False)
+    assert len(cache) == len(dataset) and cache.grid == (4, 4) and cache.num_taps == 4
+    backbone = Z3DTask(_config(toy), device="cpu").load_backbone()
+    for i in (0, len(cache) - 1):
+        sample = dataset[i]
+        taps, tokens, grid = encode_features(
+            backbone, sample.sources.images[None], sample.targets.images[None]
+        )
+        item = cache[i]
+        torch.testing.assert_close(item.target_tokens, tokens[0], rtol=1e-5, atol=1e-5)
+        for a, b in zip(item.source_taps, taps):
+            torch.testing.assert_close(a, b[0], rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(item.cam_from_world_tgt, sample.targets.cam_from_world)
+
+
+def test_feature_cache_resume_and_plan_check(toy, tmp_path):
+    from z3d.cli.train_z3d import features_command
+
+    out = tmp_path / "cache"
+    shutil.copytree(toy["cache"], out)
+    shard = out / "shards" / "shard_00001.safetensors"
+    before = {p.name: p.stat().st_mtime_ns for p in (out / "shards").iterdir()}
+    shard.unlink()
+    (out / "index.json").unlink()  # an interrupted write
+    app = _cli(("features", features_command), ("noop", lambda: None))
+    args = [
+        "features",
+        "--backbone",
+        str(toy["backbone"]),
+        "--data",
+        str(toy["data"]),
+        "--out",
+        str(out),
+        "--shard-size",
+        "16",
+    ]
+    assert CliRunner().invoke(app, [*args, "--device", "cpu"]).exit_code == 0
+    after = {p.name: p.stat().st_mtime_ns for p in (out / "shards").iterdir()}
+    assert shard.is_file() and (out / "index.json").is_file()
+    assert all(after[n] == before[n] for n in before if n != shard.name)  # completed shards kept
+    result = CliRunner().invoke(app, [*args, "--device", "cpu", "--setting", "2to4"])
+    assert result.exit_code != 0 and "different plan" in result.output
+
+
+def test_cache_and_on_the_fly_give_the_same_loss(toy, tmp_path):
+    cached = run_z3d_training(_config(toy, steps=3), out_dir=tmp_path / "cached", cpu=True)
+    live = run_z3d_training(_config(toy, steps=3, features=False), out_dir=tmp_path / "live", cpu=True)
+    torch.testing.assert_close(_losses(live.history), _losses(cached.history), rtol=1e-4, atol=1e-5)
+
+
+def test_resume_reproduces_uninterrupted_run(toy, tmp_path):
+    config = _config(toy, steps=12, ckpt_every=4)
+    full = run_z3d_training(config, out_dir=tmp_path / "full", cpu=True).history
+
+    class Killed(RuntimeError):
+        pass
+
+    def kill_at_10(step, _loss):
+        if step == 10:
+            raise Killed
+
+    with pytest.raises(Killed):
+        run_z3d_training(config, out_dir=tmp_path / "cut", cpu=True, on_step=kill_at_10)
+    assert (tmp_path / "cut" / "checkpoints" / "step_00000008").is_dir()
+    resumed = run_z3d_training(config, out_dir=tmp_path / "cut", resume=True, cpu=True).history
+    assert [s for s, _ in resumed] == list(range(1, 13))
+    torch.testing.assert_close(_losses(resumed), _losses(full), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="different configuration"):
+        run_z3d_training(
+            replace(config, calibration_samples=8), out_dir=tmp_path / "cut", resume=True, cpu=True
+        )
+
+
+@pytest.mark.slow
+def test_two_processes_match_one(toy, tmp_path):
+    if shutil.which("accelerate") is None:
+        pytest.skip("accelerate CLI not installed")
+    config = _config(toy, features=False, steps=4, batch_size=2)
+    save_config(config, tmp_path / "two.json")
+    # accelerate 1.16 runs `--cpu --num_processes 2` as ONE process; --multi_gpu with CUDA hidden
+    # starts two, which Accelerator(cpu=True) runs as MULTI_CPU (gloo). See tests/train/test_loop.py.
+    cmd = [
+        "accelerate", "launch", "--multi_gpu", "--num_processes", "2", "--num_machines", "1",
+        "--mixed_precision", "no", "--dynamo_backend", "no", "-m", "z3d.cli.train_z3d",
+        "--config", str(tmp_path / "two.json"), "--out", str(tmp_path / "two"), "--cpu",
+    ]  # fmt: skip
+    env = {**os.environ, "CUDA_VISIBLE_DEVICES": "", "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "eff. batch 4" in proc.stdout + proc.stderr  # really two processes
+    one = run_z3d_training(
+        replace(config, train=replace(config.train, batch_size=4)), out_dir=tmp_path / "one", cpu=True
+    )
+    two = [json.loads(line)[1] for line in (tmp_path / "two" / "history.jsonl").read_text().splitlines()]
+    torch.testing.assert_close(torch.tensor(two), _losses(one.history), rtol=1e-4, atol=1e-5)
+
+
+# -- configuration --------------------------------------------------------------------------------
+def test_presets_and_effective_batch():
+    s1, s2 = z3d_vggt1b_stage1(), z3d_vggt1b_stage2()
+    assert (s1.data.num_sources, s1.data.num_targets, s2.data.num_sources, s2.data.num_targets) == (
+        1,
+        1,
+        2,
+        4,
+    )
+    assert (s1.effective_batch, s1.train.steps, s2.effective_batch, s2.train.steps) == (
+        128,
+        98_000,
+        32,
+        156_000,
+    )
+    assert (
+        s1.train.optim.lr == 2e-4 and s1.train.optim.betas == (0.9, 0.95) and s1.train.optim.weight_decay == 0
+    )
+    assert s1.train.ema_decay == 0.9995 and s1.model.dit.width == 2048 and s1.data.resolution == (518, 518)
+    assert resolve_train_config(s1, num_processes=8).grad_accum == 1
+    assert resolve_train_config(s1, num_processes=1).grad_accum == 8
+    assert resolve_train_config(s2, num_processes=2).grad_accum == 4
+    with pytest.raises(ValueError, match="effective_batch"):
+        resolve_train_config(s1, num_processes=3)
+    with pytest.raises(ValueError, match="2048"):
+        z3d_vggt1b_stage1(token_dim=64)
+
+
+def test_config_resolution_and_overrides(toy, tmp_path):
+    from z3d.cli.train_z3d import build_run_config
+
+    config = build_run_config(
+        "toy", stage=2, data=toy["data"], backbone=toy["backbone"],
+        overrides=["train.steps=7", "model.dit.depth=1", "data.resolution=[56,56]", "model.fill=zeros"],
+    )  # fmt: skip
+    assert config.stage == 2 and (config.data.num_sources, config.data.num_targets) == (2, 4)
+    assert config.model.dit.width == config.model.dit.in_dim == 64  # the backbone's token dim
+    assert (
+        config.model.backbone_arch == "vggt_toy" and config.train.steps == 7 and config.model.dit.depth == 1
+    )
+    assert config.data.resolution == (56, 56) and config.model.fill == "zeros"
+    with pytest.raises(ValueError, match="train.stepz"):
+        build_run_config("toy", overrides=["train.stepz=3"])
+    with pytest.raises(ValueError, match="model.fill"):
+        build_run_config("toy", overrides=["model.fill=bogus"])
+    with pytest.raises(ValueError, match="neither a preset"):
+        build_run_config("nope")
+    partial = tmp_path / "partial.json"
+    partial.write_text(json.dumps({"preset": "toy", "train": {"steps": 3}, "data": {"num_targets": 2}}))
+    assert build_run_config(str(partial)).train.steps == 3
+    partial.write_text(json.dumps({"preset": "toy", "train": {"stepz": 3}}))
+    with pytest.raises(ValueError, match="stepz"):
+        build_run_config(str(partial))
+    save_config(config, tmp_path / "full.json")
+    assert build_run_config(str(tmp_path / "full.json")) == config
+
+
+def test_train_command_wiring(toy, tmp_path):
+    from z3d.cli.train_z3d import z3d_command
+
+    app = _cli(("z3d", z3d_command), ("noop", lambda: None))
+    args = [
+        "z3d",
+        "--config",
+        "toy",
+        "--data",
+        str(toy["data"]),
+        "--backbone",
+        str(toy["backbone"]),
+        "--out",
+        str(tmp_path / "run"),
+    ]
+    args += [
+        "--features",
+        str(toy["cache"]),
+        "--cpu",
+        "--set",
+        "train.steps=2",
+        "--set",
+        "train.batch_size=2",
+    ]
+    args += [
+        "--set",
+        "train.mixed_precision=no",
+        "--set",
+        "data.resolution=null",
+        "--set",
+        "calibration_samples=4",
+    ]
+    args += ["--set", "model.dit.depth=1"]
+    printed = CliRunner().invoke(app, [*args, "--print-config"])
+    assert printed.exit_code == 0 and json.loads(printed.output)["train"]["steps"] == 2
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "run" / "model" / "model.safetensors").is_file()
+    bad = CliRunner().invoke(app, [*args, "--set", "train.nope=1"])
+    assert bad.exit_code != 0 and "train.nope" in bad.output
