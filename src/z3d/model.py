@@ -82,6 +82,34 @@ def relative_pose12(
     return pose.float()  # [B, S_tgt, 12]
 
 
+@torch.no_grad()
+def encode_source_tokens(
+    backbone: TokenBackbone, src_images: torch.Tensor
+) -> tuple[list[torch.Tensor], tuple[int, int]]:
+    """Source patch tokens at every tap, the sources encoded **alone** (all inference has).
+
+    Shapes:
+        src_images [B, S_src, 3, H, W] -> L x [B, S_src, P, C] (float32), grid (h, w).
+    """
+    tokens = backbone.encode(src_images)
+    return [t.float() for t in tokens.patch_taps()], tokens.grid
+
+
+@torch.no_grad()
+def encode_target_tokens(
+    backbone: TokenBackbone, src_images: torch.Tensor, tgt_images: torch.Tensor
+) -> torch.Tensor:
+    """Target patch tokens at ``target_tap``, encoded **jointly after the sources** (source 0 first,
+    so the targets live in the frame source 0 anchors).
+
+    Shapes:
+        src_images [B, S_src, 3, H, W], tgt_images [B, S_tgt, 3, H, W] -> [B, S_tgt, P, C] (float32).
+    """
+    num_src = src_images.shape[1]
+    tokens = backbone.encode(torch.cat([src_images, tgt_images], dim=1))  # [B, S_src + S_tgt, ...]
+    return tokens.patch_taps()[backbone.target_tap][:, num_src:].float()
+
+
 class Z3DModel(nn.Module):
     """Frozen backbone + trainable denoiser + token statistics.
 
@@ -112,28 +140,6 @@ class Z3DModel(nn.Module):
         super().train(mode)
         self.backbone.eval()  # frozen: never in training mode
         return self
-
-    # -- features ------------------------------------------------------------------------
-    @torch.no_grad()
-    def encode_sources(self, src_images: torch.Tensor) -> tuple[list[torch.Tensor], tuple[int, int]]:
-        """Source patch tokens at every tap, the sources encoded alone.
-
-        Shapes:
-            src_images [B, S_src, 3, H, W] -> L x [B, S_src, P, C], grid (h, w).
-        """
-        tokens = self.backbone.encode(src_images)
-        return [t.float() for t in tokens.patch_taps()], tokens.grid
-
-    @torch.no_grad()
-    def encode_targets(self, src_images: torch.Tensor, tgt_images: torch.Tensor) -> torch.Tensor:
-        """Target patch tokens at ``target_tap``, encoded jointly after the sources.
-
-        Shapes:
-            src_images [B, S_src, 3, H, W], tgt_images [B, S_tgt, 3, H, W] -> [B, S_tgt, P, C].
-        """
-        num_src = src_images.shape[1]
-        tokens = self.backbone.encode(torch.cat([src_images, tgt_images], dim=1))
-        return tokens.patch_taps()[self.backbone.target_tap][:, num_src:].float()
 
     # -- training ------------------------------------------------------------------------
     def flow_loss(

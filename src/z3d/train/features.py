@@ -72,9 +72,7 @@ def encode_features(
 ) -> tuple[tuple[torch.Tensor, ...], torch.Tensor, tuple[int, int]]:
     """Source taps (sources encoded alone) and target tokens (encoded jointly after the sources).
 
-    The same rule as :meth:`z3d.model.Z3DModel.encode_sources` / ``encode_targets``: sources
-    alone is all inference will ever have; targets are encoded with the sources, source 0
-    first, so they live in the frame source 0 anchors; only patch tokens are kept.
+    :func:`z3d.model.encode_source_tokens` and :func:`z3d.model.encode_target_tokens` together.
 
     Args:
         backbone: a frozen :class:`~z3d.backbones.base.TokenBackbone`.
@@ -89,12 +87,11 @@ def encode_features(
         -> L x [B, S_src, P, C], [B, S_tgt, P, C], (h, w).
     """
     check_shapes(src_images=(src_images, "B S_src 3 H W"), tgt_images=(tgt_images, "B S_tgt 3 H W"))
-    num_src = src_images.shape[1]
-    sources = backbone.encode(src_images)
-    source_taps = tuple(t.float() for t in sources.patch_taps())
-    joint = backbone.encode(torch.cat([src_images, tgt_images], dim=1))  # [B, S_src + S_tgt, ...]
-    target_tokens = joint.patch_taps()[backbone.target_tap][:, num_src:].float()  # [B, S_tgt, P, C]
-    return source_taps, target_tokens, sources.grid
+    from z3d.model import encode_source_tokens, encode_target_tokens
+
+    source_taps, grid = encode_source_tokens(backbone, src_images)
+    target_tokens = encode_target_tokens(backbone, src_images, tgt_images)  # [B, S_tgt, P, C]
+    return tuple(source_taps), target_tokens, grid
 
 
 def source0_depth_scale(depth: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
