@@ -1,16 +1,27 @@
 """The ``z3d`` command tree (typer).
 
-Each family of subcommands lives in its own module under ``z3d.cli`` and exposes a
-``typer.Typer`` named ``app``; this module only composes them, so importing it stays cheap
-(heavy imports happen inside the commands).
+Each family of subcommands lives in its own module under ``z3d.cli``; this module only
+composes them. The command modules import their heavy dependencies (torch models,
+diffusers, accelerate) inside the commands, so ``z3d --help`` stays fast.
 """
 
 from __future__ import annotations
 
 import typer
 
-from z3d.cli import convert as _convert
-from z3d.cli import info as _info
+from z3d.cli import (
+    analyze,
+    convert,
+    data,
+    eval_backbone,
+    info,
+    predict,
+    probe,
+    train,
+    train_baselines,
+    train_z3d,
+    world,
+)
 
 app = typer.Typer(
     name="z3d",
@@ -19,25 +30,22 @@ app = typer.Typer(
     add_completion=False,
 )
 
-app.command("convert")(_convert.convert)
-app.command("info")(_info.info)
+app.command("info")(info.info)
+app.command("convert")(convert.convert)
+app.command("predict")(predict.predict)
+app.command("features")(train_z3d.features_command)
 
+# `z3d train backbone | z3d | dd | lvsm`: one group, one loop.
+train.app.command("z3d")(train_z3d.z3d_command)
+train.app.command("dd")(train_baselines.dd_command)
+train.app.command("lvsm")(train_baselines.lvsm_command)
+app.add_typer(train.app, name="train")
 
-def _register_optional() -> None:
-    """Attach subcommand groups that other modules provide (world, data, ...)."""
-    import importlib
-
-    for module_name, group in (("z3d.cli.world", "world"), ("z3d.cli.data", "data")):
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as err:
-            if err.name != module_name:
-                raise
-            continue
-        app.add_typer(module.app, name=group)
-
-
-_register_optional()
+app.add_typer(world.app, name="world")
+app.add_typer(data.app, name="data")
+app.add_typer(eval_backbone.app, name="eval")
+app.add_typer(probe.app, name="probe")
+app.add_typer(analyze.app, name="analyze")
 
 
 if __name__ == "__main__":

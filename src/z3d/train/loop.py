@@ -76,10 +76,27 @@ class TrainResult:
     history: list[tuple[int, float]]
 
 
+def _reset_accelerate_state() -> None:
+    """Forget accelerate's process-wide singleton state between runs of one process.
+
+    accelerate keeps one ``AcceleratorState`` per process and refuses a second Accelerator
+    with another precision; a library that trains several models in one process (tests,
+    notebooks, the bf16-vs-fp32 benchmark) must reset it. Never under a distributed launch,
+    where the state holds the process group.
+    """
+    from accelerate.state import AcceleratorState, GradientState
+
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        return
+    AcceleratorState._reset_state(reset_partial_state=True)
+    GradientState._reset_state()
+
+
 def build_accelerator(config: TrainConfig, *, cpu: bool | None = None):
     """The single place that creates the ``Accelerator``."""
     from accelerate import Accelerator
 
+    _reset_accelerate_state()
     device = "cpu" if cpu or not torch.cuda.is_available() else "cuda"
     precision = config.mixed_precision
     if precision == "auto":

@@ -1,0 +1,554 @@
+"""Depth Diffusion (DD) baseline (paper §4 "Baselines", DECISIONS §10).
+
+Z3D's architecture with the output space changed: the same DiT denoiser, the same flow
+matching and the same shift rule, but what is diffused is the target view's *depth* in
+pixel space instead of its 3DFM tokens, and what conditions it is the *source depth*
+instead of the source tokens. No 3DFM token ever reaches the denoiser.
+
+What happens, in order:
+
+1. The frozen 3DFM predicts the source depth (sources encoded alone, all inference has).
+   Each map becomes ``log(depth / m)``, ``m`` the median of source 0's predicted depth, and
+   is cut into ``patch_size x patch_size`` patches (14 x 14 for VGGT): one cross-attention
+   "tap" of ``patch_size²`` channels per view (a second tap carries the log-confidence
+   when ``condition="depth_conf"``).
+2. The clean signal ``x0`` is the 3DFM's own depth of the target view (targets encoded
+   jointly after the sources, source 0 first, the arrangement Z3D takes its target tokens
+   from), as ``log(depth / m)`` with ``m`` source 0's median depth *of the same joint run*,
+   patchified the same way and standardised per channel (:class:`TokenStandardizer`).
+3. The target poses condition the denoiser exactly as in Z3D (12-d pose relative to source
+   0, translations divided by source 0's median depth; :func:`z3d.model.relative_pose12`).
+4. Flow matching: ``x_σ = (1-σ) x0 + σ ε``, target ``ε - x0``, shift ``α = sqrt(m / 4096)``
+   with ``m = S_tgt · P · patch_size²`` of the tensor actually diffused.
+5. A sample is de-standardised, un-patchified and exponentiated:
+   ``depth = scale · exp(x0)``, where ``scale`` is source 0's median depth in whatever units
+   the caller wants the output in (the 3DFM's by default).
+
+Log-ratios are unit-free, so the same network serves metric and relative-depth data.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, TypeVar
+
+import torch
+from einops import rearrange
+from torch import nn
+
+from z3d.backbones.base import TokenBackbone
+from z3d.diffusion.dit import DiT, DiTConfig
+from z3d.diffusion.normalization import TokenStandardizer
+from z3d.diffusion.sampling import sample_tokens
+from z3d.diffusion.schedules import (
+    FlowMatchingConfig,
+    add_noise,
+    sample_training_sigmas,
+    velocity_target,
+)
+from z3d.model import relative_pose12, source_depth_scale
+from z3d.utils.config import config_from_dict, config_to_dict
+from z3d.utils.io import atomic_dir
+from z3d.utils.shapes import check_shapes
+
+ConfigT = TypeVar("ConfigT")
+
+__all__ = [
+    "DDCondition",
+    "DepthCondition",
+    "DepthDiffusionConfig",
+    "DepthDiffusionModel",
+    "DepthDiffusionPrediction",
+    "dd_dit_config",
+    "depth_to_patches",
+    "flow_matching_loss",
+    "load_depth_diffusion",
+    "patches_to_depth",
+    "patchify",
+    "read_model_dir",
+    "save_depth_diffusion",
+    "save_model_dir",
+    "unpatchify",
+]
+
+DDCondition = Literal["depth", "depth_conf"]
+_NUM_TAPS: dict[str, int] = {"depth": 1, "depth_conf": 2}
+
+
+# -- patches ---------------------------------------------------------------------------------
+def patchify(x: torch.Tensor, patch_size: int) -> torch.Tensor:
+    """Cut images into non-overlapping patches, row-major over the grid.
+
+    Each patch is flattened row-major over its pixels with the channels innermost, so a
+    ``C = 1`` patch is its ``patch_size x patch_size`` block read like text.
+
+    Args:
+        x: images, channels first.
+        patch_size: patch side ``p``; ``H`` and ``W`` must be multiples of it.
+
+    Returns:
+        The patches.
+
+    Shapes:
+        x ``[..., C, H, W]`` -> ``[..., h*w, p*p*C]`` with ``h = H/p``, ``w = W/p``.
+    """
+    H, W = x.shape[-2:]
+    if patch_size < 1 or H % patch_size or W % patch_size:
+        raise ValueError(f"patchify: image size {(H, W)} is not a multiple of patch_size={patch_size}")
+    return rearrange(x, "... c (h p1) (w p2) -> ... (h w) (p1 p2 c)", p1=patch_size, p2=patch_size)
+
+
+def unpatchify(x: torch.Tensor, grid: tuple[int, int], patch_size: int) -> torch.Tensor:
+    """Inverse of :func:`patchify`.
+
+    Shapes:
+        x ``[..., h*w, p*p*C]`` -> ``[..., C, h*p, w*p]``.
+    """
+    h, w = grid
+    num_tokens, dim = x.shape[-2:]
+    if num_tokens != h * w or dim % (patch_size * patch_size):
+        raise ValueError(
+            f"unpatchify: patches {tuple(x.shape[-2:])} do not fit grid {tuple(grid)} with patch_size={patch_size}"
+        )
+    return rearrange(x, "... (h w) (p1 p2 c) -> ... c (h p1) (w p2)", h=h, w=w, p1=patch_size, p2=patch_size)
+
+
+def depth_to_patches(
+    depth: torch.Tensor, scale: torch.Tensor, patch_size: int, *, min_depth: float = 1e-6
+) -> torch.Tensor:
+    """``log(depth / scale)`` cut into patches (the DD signal and its conditioning).
+
+    Args:
+        depth: positive z-depth (a 3DFM prediction is dense; values below ``min_depth`` are
+            clamped, a guard for the logarithm).
+        scale: one positive reference depth per sample (source 0's median depth).
+        patch_size: patch side.
+        min_depth: clamp of ``depth`` before the logarithm.
+
+    Shapes:
+        depth ``[B, S, H, W]``, scale ``[B]`` -> ``[B, S, P, p*p]``.
+    """
+    check_shapes(depth=(depth, "B S H W"), scale=(scale, "B"))
+    if not bool((scale > 0).all()):
+        raise ValueError("scale: the reference depth must be positive")
+    log_ratio = torch.log(depth.float().clamp_min(min_depth)) - torch.log(scale.float())[:, None, None, None]
+    return patchify(log_ratio[:, :, None], patch_size)  # [B, S, P, p*p]
+
+
+def patches_to_depth(
+    patches: torch.Tensor, scale: torch.Tensor, *, grid: tuple[int, int], patch_size: int
+) -> torch.Tensor:
+    """Inverse of :func:`depth_to_patches`: ``scale · exp(unpatchify(patches))``.
+
+    Shapes:
+        patches ``[B, S, P, p*p]``, scale ``[B]`` -> depth ``[B, S, H, W]``.
+    """
+    check_shapes(patches=(patches, f"B S P {patch_size * patch_size}"), scale=(scale, "B"))
+    log_ratio = unpatchify(patches.float(), grid, patch_size)[:, :, 0]  # [B, S, H, W]
+    return scale.float()[:, None, None, None] * torch.exp(log_ratio)
+
+
+# -- the shared flow-matching objective ------------------------------------------------------
+def flow_matching_loss(
+    denoiser: DiT,
+    x0: torch.Tensor,
+    sources: Sequence[torch.Tensor],
+    pose12: torch.Tensor,
+    *,
+    grid: tuple[int, int],
+    generators: Sequence[torch.Generator],
+    flow: FlowMatchingConfig,
+) -> torch.Tensor:
+    """Velocity MSE of one batch, the objective of :meth:`z3d.model.Z3DModel.flow_loss`.
+
+    One generator per sample draws its σ then its noise, so the noise does not depend on
+    how samples are batched or spread over processes. α comes from the diffused tensor.
+
+    Args:
+        denoiser: the DiT.
+        x0: clean (standardised) signal.
+        sources: the conditioning taps.
+        pose12: relative pose of every target view.
+        grid: the target patch grid.
+        generators: one RNG per sample.
+        flow: schedule settings.
+
+    Returns:
+        The scalar mean squared velocity error (float32).
+
+    Shapes:
+        x0 ``[B, S_tgt, P, C]``, sources ``L x [B, S_src, P_src, C_tap]``, pose12 ``[B, S_tgt, 12]``.
+    """
+    B, S, P, C = x0.shape
+    if len(generators) != B:
+        raise ValueError(f"flow_matching_loss: {len(generators)} generators for a batch of {B}")
+    shift = flow.resolve_shift(num_views=S, num_tokens=P, dim=C)
+    sigma = torch.cat(
+        [sample_training_sigmas(1, shift=shift, config=flow, generator=g) for g in generators]
+    ).to(x0.device)  # [B]
+    noise = torch.stack([torch.randn(S, P, C, generator=g) for g in generators]).to(x0.device)
+    x_t = add_noise(x0, noise, sigma)
+    velocity = denoiser(x_t, sigma, pose12, grid=grid, sources=sources)
+    return torch.mean((velocity.float() - velocity_target(x0, noise)) ** 2)
+
+
+# -- config ----------------------------------------------------------------------------------
+def dd_dit_config(
+    *, width: int, depth: int, num_heads: int, patch_size: int = 14, condition: DDCondition = "depth"
+) -> DiTConfig:
+    """The DD denoiser: Z3D's DiT with ``patch_size²``-channel signal and taps."""
+    if condition not in _NUM_TAPS:
+        raise ValueError(f"condition: unknown {condition!r}; known {sorted(_NUM_TAPS)}")
+    dim = patch_size * patch_size
+    return DiTConfig(
+        width=width,
+        depth=depth,
+        num_heads=num_heads,
+        token_dim=dim,
+        tap_dim=dim,
+        num_taps=_NUM_TAPS[condition],
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class DepthDiffusionConfig:
+    """The Depth Diffusion baseline (the backbone's config travels with its own weights).
+
+    Attributes:
+        backbone_arch: registry name of the 3DFM family whose depth is diffused.
+        patch_size: side of the depth patches; must equal the backbone's patch size.
+        condition: ``"depth"``: one tap, the source log-depth ratio; ``"depth_conf"``: plus
+            a second tap with the log of the 3DFM's depth confidence.
+        dit: the denoiser (``token_dim = tap_dim = patch_size²``; ``dd_dit_config``).
+        flow: flow-matching training and sampling settings (Z3D's).
+        min_depth: clamp before the logarithm.
+    """
+
+    backbone_arch: str = "vggt"
+    patch_size: int = 14
+    condition: DDCondition = "depth"
+    dit: DiTConfig
+    flow: FlowMatchingConfig = field(default_factory=FlowMatchingConfig)
+    min_depth: float = 1e-6
+
+    def __post_init__(self) -> None:
+        if self.condition not in _NUM_TAPS:
+            raise ValueError(f"DepthDiffusionConfig.condition: unknown {self.condition!r}")
+        dim = self.patch_size * self.patch_size
+        if self.dit.in_dim != dim or self.dit.source_dim != dim:
+            raise ValueError(
+                f"DepthDiffusionConfig.dit: token_dim {self.dit.in_dim} and tap_dim {self.dit.source_dim} "
+                f"must equal patch_size² = {dim}"
+            )
+        if self.dit.num_taps != _NUM_TAPS[self.condition]:
+            raise ValueError(
+                f"DepthDiffusionConfig.dit.num_taps {self.dit.num_taps} != {_NUM_TAPS[self.condition]} "
+                f"taps of condition={self.condition!r}"
+            )
+        if not self.min_depth > 0:
+            raise ValueError(f"DepthDiffusionConfig.min_depth must be > 0, got {self.min_depth}")
+
+
+@dataclass(frozen=True)
+class DepthCondition:
+    """What conditions the DD denoiser: the patchified 3DFM source depth.
+
+    Attributes:
+        taps: ``num_taps`` tensors ``[B, S_src, P, p*p]`` (log-depth ratio, then log-confidence).
+        grid: the patch grid ``(h, w)``.
+        median: source 0's median predicted depth ``[B]`` (the 3DFM's units).
+        depth: the 3DFM source depth ``[B, S_src, H, W]``.
+    """
+
+    taps: tuple[torch.Tensor, ...]
+    grid: tuple[int, int]
+    median: torch.Tensor
+    depth: torch.Tensor
+
+
+@dataclass(frozen=True)
+class DepthDiffusionPrediction:
+    """Target depth sampled by DD.
+
+    Attributes:
+        depth: ``[B, S_tgt, H, W]`` z-depth in the units of ``scale``.
+        log_ratio: the sampled signal ``log(depth / scale)`` as patches ``[B, S_tgt, P, p*p]``.
+        scale: source 0's median depth used for the poses and the output units ``[B]``.
+    """
+
+    depth: torch.Tensor
+    log_ratio: torch.Tensor
+    scale: torch.Tensor
+
+
+# -- the model -------------------------------------------------------------------------------
+class DepthDiffusionModel(nn.Module):
+    """Frozen 3DFM (depth only) + Z3D's DiT over depth patches + per-channel statistics.
+
+    Args:
+        config: the model configuration.
+        backbone: a frozen 3DFM implementing :class:`TokenBackbone`; only its depth is used.
+    """
+
+    def __init__(self, config: DepthDiffusionConfig, backbone: nn.Module) -> None:
+        super().__init__()
+        if not isinstance(backbone, TokenBackbone):
+            raise TypeError(
+                f"DepthDiffusionModel: {type(backbone).__name__} does not implement TokenBackbone"
+            )
+        if backbone.patch_size != config.patch_size:
+            raise ValueError(
+                f"DepthDiffusionConfig.patch_size {config.patch_size} != backbone patch size {backbone.patch_size}"
+            )
+        self.config = config
+        self.backbone = backbone.eval().requires_grad_(False)
+        self.denoiser = DiT(config.dit)
+        self.standardizer = TokenStandardizer(config.dit.in_dim)
+
+    def train(self, mode: bool = True) -> DepthDiffusionModel:
+        super().train(mode)
+        self.backbone.eval()  # frozen: never in training mode
+        return self
+
+    # -- depth from the 3DFM -------------------------------------------------------------
+    def condition_from_depth(self, depth: torch.Tensor, conf: torch.Tensor | None = None) -> DepthCondition:
+        """The conditioning taps of a dense source depth (the 3DFM's; any other dense map works).
+
+        Every pixel must be positive: a depth with holes (GT) needs them filled first, since
+        holes would be clamped to ``min_depth`` and dominate the log-ratios.
+
+        Shapes:
+            depth ``[B, S_src, H, W]``, conf ``[B, S_src, H, W]`` -> taps ``[B, S_src, P, p*p]``.
+        """
+        check_shapes(depth=(depth, "B S H W"), conf=(conf, "B S H W"))
+        p = self.config.patch_size
+        median = source_depth_scale(depth, depth > 0)  # [B]
+        taps = [depth_to_patches(depth, median, p, min_depth=self.config.min_depth)]
+        if self.config.condition == "depth_conf":
+            if conf is None:
+                raise ValueError("conf: condition='depth_conf' needs the 3DFM's depth confidence")
+            ones = torch.ones_like(median)
+            taps.append(depth_to_patches(conf, ones, p, min_depth=self.config.min_depth))  # log conf
+        H, W = depth.shape[-2:]
+        return DepthCondition(taps=tuple(taps), grid=(H // p, W // p), median=median, depth=depth)
+
+    @torch.no_grad()
+    def encode_sources(self, src_images: torch.Tensor) -> DepthCondition:
+        """3DFM depth of the sources encoded alone, as conditioning taps.
+
+        Shapes:
+            src_images ``[B, S_src, 3, H, W]`` -> taps ``[B, S_src, P, p*p]``.
+        """
+        tokens = self.backbone.encode(src_images)
+        pred = self.backbone.decode_depth(tokens.patch_taps(), grid=tokens.grid)
+        return self.condition_from_depth(pred.depth.float(), pred.conf.float())
+
+    @torch.no_grad()
+    def encode_targets(self, src_images: torch.Tensor, tgt_images: torch.Tensor) -> torch.Tensor:
+        """The clean signal: 3DFM target depth (encoded after the sources) as log-ratio patches.
+
+        The reference depth is source 0's median *in the same joint run*, so the ratio does
+        not depend on the scale the 3DFM picks for that run.
+
+        Shapes:
+            src_images ``[B, S_src, 3, H, W]``, tgt_images ``[B, S_tgt, 3, H, W]`` -> ``[B, S_tgt, P, p*p]``.
+        """
+        check_shapes(src=(src_images, "B S_src 3 H W"), tgt=(tgt_images, "B S_tgt 3 H W"))
+        num_src = src_images.shape[1]
+        tokens = self.backbone.encode(torch.cat([src_images, tgt_images], dim=1))
+        depth = self.backbone.decode_depth(tokens.patch_taps(), grid=tokens.grid).depth.float()
+        median = source_depth_scale(depth[:, :num_src], depth[:, :num_src] > 0)  # [B]
+        return depth_to_patches(
+            depth[:, num_src:], median, self.config.patch_size, min_depth=self.config.min_depth
+        )
+
+    # -- training ------------------------------------------------------------------------
+    def flow_loss(
+        self,
+        sources: Sequence[torch.Tensor],
+        x0_patches: torch.Tensor,
+        pose12: torch.Tensor,
+        *,
+        grid: tuple[int, int],
+        generators: Sequence[torch.Generator],
+    ) -> torch.Tensor:
+        """Velocity MSE of one batch (one generator per sample).
+
+        Shapes:
+            sources ``L x [B, S_src, P, p*p]``, x0_patches ``[B, S_tgt, P, p*p]``, pose12 ``[B, S_tgt, 12]``.
+        """
+        x0 = self.standardizer.normalize(x0_patches.float())
+        return flow_matching_loss(
+            self.denoiser, x0, sources, pose12, grid=grid, generators=generators, flow=self.config.flow
+        )
+
+    # -- inference -----------------------------------------------------------------------
+    @torch.no_grad()
+    def sample(
+        self,
+        sources: Sequence[torch.Tensor],
+        pose12: torch.Tensor,
+        *,
+        grid: tuple[int, int],
+        num_steps: int | None = None,
+        generator: torch.Generator | None = None,
+        use_cache: bool = True,
+    ) -> torch.Tensor:
+        """Sample de-standardised target log-ratio patches ``[B, S_tgt, P, p*p]`` (float32)."""
+        patches = sample_tokens(
+            self.denoiser,
+            sources=sources,
+            pose12=pose12,
+            grid=grid,
+            config=self.config.flow,
+            generator=generator,
+            num_steps=num_steps,
+            use_cache=use_cache,
+        )
+        return self.standardizer.denormalize(patches)
+
+    def decode(self, patches: torch.Tensor, *, grid: tuple[int, int], scale: torch.Tensor) -> torch.Tensor:
+        """Depth ``[B, S_tgt, H, W]`` in the units of ``scale`` [B] (source 0's median depth)."""
+        return patches_to_depth(patches, scale, grid=grid, patch_size=self.config.patch_size)
+
+    @torch.no_grad()
+    def predict(
+        self,
+        src_images: torch.Tensor,
+        cam_from_world_src0: torch.Tensor,
+        cam_from_world_tgt: torch.Tensor,
+        *,
+        scale: torch.Tensor | None = None,
+        num_steps: int | None = None,
+        generator: torch.Generator | None = None,
+    ) -> DepthDiffusionPrediction:
+        """Target depth from source images and target poses.
+
+        Args:
+            src_images: source RGB in [0, 1], source 0 first.
+            cam_from_world_src0: source 0's pose (OpenCV world -> camera).
+            cam_from_world_tgt: the target poses, same world frame and units.
+            scale: source 0's median depth in the poses' units (DECISIONS §5: a metric scale
+                or depth the user has); ``None`` takes the 3DFM's own, and the poses are
+                then assumed to be in the 3DFM's units.
+            num_steps: Euler steps (default ``flow.num_inference_steps``).
+            generator: RNG of the starting noise.
+
+        Returns:
+            Depth in the units of ``scale``.
+
+        Shapes:
+            src_images ``[B, S_src, 3, H, W]``, cam_from_world_src0 ``[B, 4, 4]``,
+            cam_from_world_tgt ``[B, S_tgt, 4, 4]`` -> depth ``[B, S_tgt, H, W]``.
+        """
+        check_shapes(
+            src_images=(src_images, "B S 3 H W"),
+            cam_from_world_src0=(cam_from_world_src0, "B 4 4"),
+            cam_from_world_tgt=(cam_from_world_tgt, "B S_tgt 4 4"),
+            scale=(scale, "B"),
+        )
+        condition = self.encode_sources(src_images)
+        scale = condition.median if scale is None else scale.float()
+        pose12 = relative_pose12(cam_from_world_src0, cam_from_world_tgt, scale)
+        patches = self.sample(
+            condition.taps, pose12, grid=condition.grid, num_steps=num_steps, generator=generator
+        )
+        depth = self.decode(patches, grid=condition.grid, scale=scale)
+        return DepthDiffusionPrediction(depth=depth, log_ratio=patches, scale=scale)
+
+
+# -- checkpoints -----------------------------------------------------------------------------
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+
+
+def save_model_dir(
+    directory: str | Path,
+    *,
+    arch: str,
+    config: Any,
+    state_dict: Mapping[str, torch.Tensor],
+    extra: Mapping[str, Any] | None = None,
+) -> Path:
+    """Write ``config.json`` (arch, config class, config, ``extra``) + ``model.safetensors`` atomically."""
+    from safetensors.torch import save_file
+
+    state = {k: v.detach().contiguous().cpu() for k, v in state_dict.items()}
+    directory = Path(directory)
+    with atomic_dir(directory) as tmp:
+        save_file(state, str(tmp / WEIGHTS_NAME), metadata={"arch": arch, "format": "z3d"})
+        payload = {
+            "arch": arch,
+            "class": type(config).__name__,
+            "config": config_to_dict(config),
+            **(extra or {}),
+        }
+        (tmp / CONFIG_NAME).write_text(json.dumps(payload, indent=2) + "\n")
+    return directory
+
+
+def read_model_dir(
+    directory: str | Path, *, arch: str, config_cls: type[ConfigT]
+) -> tuple[ConfigT, dict[str, torch.Tensor], dict[str, Any]]:
+    """Read a directory written by :func:`save_model_dir`: ``(config, state_dict, payload)``.
+
+    Raises:
+        FileNotFoundError: a file is missing.
+        ValueError: the directory holds another architecture or a malformed config.
+    """
+    from z3d.backbones.checkpoint import read_state_dict
+
+    directory = Path(directory)
+    path = directory / CONFIG_NAME
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: config file not found")
+    try:
+        payload = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: not valid JSON ({err})") from err
+    if payload.get("arch") != arch or "config" not in payload:
+        raise ValueError(
+            f"{path}: field 'arch' is {payload.get('arch')!r}, expected {arch!r} (with a 'config')"
+        )
+    config = config_from_dict(config_cls, payload["config"], where=f"{path}:config")
+    return config, read_state_dict(directory / WEIGHTS_NAME), payload
+
+
+def _trainable_state(model: nn.Module) -> dict[str, torch.Tensor]:
+    """Every tensor but the frozen backbone's (which travels with its own checkpoint)."""
+    return {k: v for k, v in model.state_dict().items() if not k.startswith("backbone.")}
+
+
+def save_depth_diffusion(
+    model: DepthDiffusionModel, directory: str | Path, *, backbone_dir: str | None = None
+) -> Path:
+    """Save the denoiser and statistics (not the backbone); ``backbone_dir`` is recorded."""
+    return save_model_dir(
+        directory,
+        arch="depth_diffusion",
+        config=model.config,
+        state_dict=_trainable_state(model),
+        extra={"backbone": backbone_dir},
+    )
+
+
+def load_depth_diffusion(
+    directory: str | Path, *, backbone: nn.Module | None = None, device: torch.device | str = "cpu"
+) -> DepthDiffusionModel:
+    """Load a DD model strictly; the backbone is ``backbone`` or the one recorded at save time."""
+    from z3d.backbones.checkpoint import load_backbone, load_state_dict_into
+
+    config, state, payload = read_model_dir(
+        directory, arch="depth_diffusion", config_cls=DepthDiffusionConfig
+    )
+    if backbone is None:
+        if not payload.get("backbone"):
+            raise ValueError(f"{Path(directory) / CONFIG_NAME}: no 'backbone' recorded; pass backbone=")
+        backbone = load_backbone(payload["backbone"])
+    model = DepthDiffusionModel(config, backbone)
+    target = nn.ModuleDict({"denoiser": model.denoiser, "standardizer": model.standardizer})
+    load_state_dict_into(target, state, source=str(Path(directory) / WEIGHTS_NAME))
+    return model.to(device).eval()

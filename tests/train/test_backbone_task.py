@@ -1,0 +1,200 @@
+"""Tests of VGGT-style backbone training: first-view normalisation, view sets, a few-step
+training run whose loss falls, export/reload, the evaluation and the CLI overrides."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from z3d.backbones.checkpoint import load_pretrained
+from z3d.data.overlap import box_room_scene, scene_overlap
+from z3d.data.sample import Views
+from z3d.data.scene import write_scene
+from z3d.geometry.cameras import invert_rigid
+from z3d.geometry.projection import unproject_depth
+from z3d.train.backbone_task import (
+    BackboneTask,
+    BackboneTaskConfig,
+    ViewSetDataset,
+    backbone_toy_preset,
+    normalize_to_first_view,
+    toy_model_config,
+)
+from z3d.train.loop import TrainConfig, train
+from z3d.train.optim import OptimConfig
+
+RES = 56
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One torch thread: on a busy shared machine two threads mostly wait on each other."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> Path:
+    """Two analytic box-room scenes x 6 views at 56², with overlap matrices, per split."""
+    root = tmp_path_factory.mktemp("box_world")
+    for split in ("train", "test"):
+        for i in range(2):
+            scene = box_room_scene(
+                f"{split}_{i}", num_views=6, height=RES, width=RES, split=split, seed=10 * i + len(split)
+            )
+            overlap, _ = scene_overlap(scene.depth, scene.K, scene.cam_from_world)
+            write_scene(replace(scene, overlap=overlap), root)
+    return root
+
+
+def _tiny_task(root: Path, **kw) -> BackboneTask:
+    model = toy_model_config(embed_dim=32, depth=4, num_heads=2, dpt_features=16)
+    model = replace(
+        model,
+        aggregator=replace(
+            model.aggregator, image_encoder=replace(model.aggregator.image_encoder, img_size=RES)
+        ),
+    )
+    return BackboneTask(
+        BackboneTaskConfig(data_root=str(root), min_views=2, max_views=3, model=model, epoch_length=64, **kw)
+    )
+
+
+def _batched(views: list[Views]) -> Views:
+    return Views(
+        images=torch.stack([v.images for v in views]),
+        depth=torch.stack([v.depth for v in views]),
+        valid=torch.stack([v.valid for v in views]),
+        K=torch.stack([v.K for v in views]),
+        cam_from_world=torch.stack([v.cam_from_world for v in views]),
+    )
+
+
+def test_view_sets(world):
+    ds = ViewSetDataset(world, "train", num_views=3)
+    assert len(ds) == 12  # one per (scene, anchor)
+    item = ds[7]
+    assert item.images.shape == (3, 3, RES, RES) and item.valid.any()
+    again = ViewSetDataset(world, "train", num_views=3)[7]
+    torch.testing.assert_close(item.cam_from_world, again.cam_from_world)  # seeded per item
+    header_cfw = torch.from_numpy(ds.headers[1].cam_from_world[1].astype(np.float32))
+    torch.testing.assert_close(item.cam_from_world[0], header_cfw)  # anchor first: scene 1, view 1
+    with pytest.raises(ValueError, match="num_views"):
+        ViewSetDataset(world, "train", num_views=7)
+
+
+def test_normalize_to_first_view(world):
+    ds = ViewSetDataset(world, "train", num_views=3)
+    batch = normalize_to_first_view(_batched([ds[0], ds[8]]))
+    # The first camera is the identity pose: zero translation, quaternion (0, 0, 0, 1).
+    torch.testing.assert_close(
+        batch.pose_enc[:, 0, :7], torch.tensor([0.0] * 6 + [1.0]).expand(2, 7), atol=1e-5, rtol=0
+    )
+    torch.testing.assert_close(batch.cam_from_first[:, 0], torch.eye(4).expand(2, 4, 4), atol=1e-5, rtol=0)
+    # Unit mean distance of the valid GT points to the first camera.
+    dist = batch.points.norm(dim=-1)
+    for b in range(2):
+        assert dist[b][batch.valid[b]].mean().item() == pytest.approx(1.0, rel=1e-4)
+    # Points mapped into each view's camera have that view's (normalised) depth as z.
+    homo = torch.cat([batch.points, torch.ones_like(batch.points[..., :1])], dim=-1)  # [B, S, H, W, 4]
+    in_cam = torch.einsum("bsij,bshwj->bshwi", batch.cam_from_first, homo)[..., 2]
+    torch.testing.assert_close(in_cam[batch.valid], batch.depth[batch.valid], atol=1e-4, rtol=1e-4)
+    # And they are the first view's own unprojection there (frame 0 = camera 0).
+    K0 = ds[0].K[0]
+    own = unproject_depth(batch.depth[0, 0].double(), K0.double()).float()
+    torch.testing.assert_close(batch.points[0, 0], own, atol=1e-4, rtol=1e-4)
+    # Relative translations are scaled like the points.
+    raw = ds[0].cam_from_world.double()
+    rel = (raw[1] @ invert_rigid(raw[0]))[:3, 3] / batch.scale[0].double()
+    torch.testing.assert_close(batch.cam_from_first[0, 1, :3, 3].double(), rel, atol=1e-4, rtol=1e-4)
+
+
+def test_collate_draws_view_count_per_batch(world):
+    task = _tiny_task(world)
+    ds = task.train_dataset()
+    counts = set()
+    for start in range(0, 40, 4):
+        batch = task.collate([(ds[i], i) for i in range(start, start + 4)])
+        assert batch.images.shape[:2] == (4, task.num_views_for(start))
+        counts.add(batch.images.shape[1])
+    assert counts == {2, 3}
+
+
+def test_few_step_training_loss_falls_and_exports(world, tmp_path):
+    from z3d.eval.backbone import BackboneEvalConfig, evaluate_backbone
+
+    task = _tiny_task(world)
+    cfg = TrainConfig(
+        steps=12,
+        batch_size=2,
+        optim=OptimConfig(lr=2e-3, warmup_frac=0.05, constant_until_frac=1.0),
+        ema_decay=0.5,
+        mixed_precision="no",
+        log_every=4,
+        val_every=0,
+        ckpt_every=0,
+        seed=0,
+    )
+    result = train(task, cfg, out_dir=tmp_path / "run", cpu=True)
+    losses = [v for _, v in result.history]
+    assert len(losses) == 12 and all(np.isfinite(losses))
+    assert np.mean(losses[-4:]) < 0.8 * np.mean(losses[:4])
+    model = load_pretrained(result.model_dir)  # strict load of config.json + model.safetensors
+    images = torch.rand(1, 2, 3, RES, RES)
+    # init_from starts a new run from the exported weights (strictly, same architecture).
+    resumed = BackboneTask(replace(task.config, init_from=str(result.model_dir))).build_model()
+    torch.testing.assert_close(model(images).depth, resumed.eval()(images).depth)
+    other = replace(task.config.model, target_tap=0)
+    with pytest.raises(ValueError, match="init_from"):
+        BackboneTask(replace(task.config, model=other, init_from=str(result.model_dir))).build_model()
+    metrics = evaluate_backbone(
+        model, str(world), "test", config=BackboneEvalConfig(num_views=2, sets_per_scene=1)
+    )
+    assert metrics["num_sets"] == 2 and metrics["num_views"] == 4
+    assert 0.0 <= metrics["delta1"] <= 1.0 and metrics["abs_rel"] >= 0.0
+    assert {"rot_err_deg", "trans_err_deg", "fov_err_deg"} <= set(metrics)
+
+
+def test_relative_camera_errors():
+    from z3d.eval.backbone import relative_camera_errors
+
+    def pose(angle_deg: float, t) -> torch.Tensor:
+        a = np.deg2rad(angle_deg)
+        T = torch.eye(4, dtype=torch.float64)
+        T[:3, :3] = torch.tensor([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+        T[:3, 3] = torch.tensor(t, dtype=torch.float64)
+        return T
+
+    gt = torch.stack([pose(0, [0, 0, 0]), pose(30, [1, 0, 0])])[None]  # [1, 2, 4, 4]
+    world_shift = pose(45, [0.3, -2.0, 1.0])  # a different world frame changes nothing
+    rot, trans = relative_camera_errors(gt @ world_shift, gt)
+    assert rot.abs().max() < 1e-4 and trans.abs().max() < 1e-4
+    pred = torch.stack([pose(0, [0, 0, 0]), pose(40, [0, 2, 0])])[None]
+    rot, trans = relative_camera_errors(pred, gt)
+    assert rot.item() == pytest.approx(10.0, abs=1e-4) and trans.item() == pytest.approx(90.0, abs=1e-4)
+
+
+def test_preset_and_cli_overrides():
+    from z3d.cli.train import apply_overrides, resolve_run_config
+
+    preset = backbone_toy_preset()
+    train_cfg, task_cfg, tree = resolve_run_config(
+        preset,
+        options={"train.steps": 7, "task.data_root": "/x"},
+        overrides=["task.camera.gamma=0.5", "train.optim.lr=1e-3"],
+    )
+    assert train_cfg.steps == 7 and task_cfg.data_root == "/x" and task_cfg.camera.gamma == 0.5
+    assert train_cfg.optim.lr == 1e-3 and tree["train"]["steps"] == 7
+    assert task_cfg.model == preset[1].model  # the nested VGGT config survives the round trip
+    with pytest.raises(ValueError, match="task.nope"):
+        apply_overrides(tree, ["task.nope=1"])
+    with pytest.raises(ValueError, match="expected"):
+        apply_overrides(tree, ["train.steps"])
+    with pytest.raises(ValueError, match="min_views"):
+        resolve_run_config(preset, options={}, overrides=["task.min_views=5"])
