@@ -26,12 +26,10 @@ from torch import nn
 from z3d.backbones.base import FillMode, TokenBackbone, fill_taps
 from z3d.diffusion.dit import DiT, DiTConfig
 from z3d.diffusion.normalization import TokenStandardizer
+from z3d.diffusion.objective import flow_matching_loss
 from z3d.diffusion.sampling import sample_tokens
 from z3d.diffusion.schedules import (
     FlowMatchingConfig,
-    add_noise,
-    sample_training_sigmas,
-    velocity_target,
 )
 from z3d.geometry.cameras import pose_vector_12d
 from z3d.utils.shapes import check_shapes
@@ -156,18 +154,10 @@ class Z3DModel(nn.Module):
         Shapes:
             sources L x [B, S_src, P, C], x0_tokens [B, S_tgt, P, C], pose12 [B, S_tgt, 12].
         """
-        B, S, P, C = x0_tokens.shape
-        if len(generators) != B:
-            raise ValueError(f"flow_loss: {len(generators)} generators for a batch of {B}")
         x0 = self.standardizer.normalize(x0_tokens)
-        shift = self.config.flow.resolve_shift(num_views=S, num_tokens=P, dim=C)
-        sigma = torch.cat(
-            [sample_training_sigmas(1, shift=shift, config=self.config.flow, generator=g) for g in generators]
-        ).to(x0.device)  # [B]
-        noise = torch.stack([torch.randn(S, P, C, generator=g) for g in generators]).to(x0.device)
-        x_t = add_noise(x0, noise, sigma)
-        velocity = self.denoiser(x_t, sigma, pose12, grid=grid, sources=sources)
-        return torch.mean((velocity.float() - velocity_target(x0, noise)) ** 2)
+        return flow_matching_loss(
+            self.denoiser, x0, sources, pose12, grid=grid, generators=generators, flow=self.config.flow
+        )
 
     # -- inference -----------------------------------------------------------------------
     @torch.no_grad()

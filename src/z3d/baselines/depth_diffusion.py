@@ -42,12 +42,10 @@ from torch import nn
 from z3d.backbones.base import TokenBackbone
 from z3d.diffusion.dit import DiT, DiTConfig
 from z3d.diffusion.normalization import TokenStandardizer
+from z3d.diffusion.objective import flow_matching_loss
 from z3d.diffusion.sampling import sample_tokens
 from z3d.diffusion.schedules import (
     FlowMatchingConfig,
-    add_noise,
-    sample_training_sigmas,
-    velocity_target,
 )
 from z3d.model import relative_pose12, source_depth_scale
 from z3d.utils.config import config_from_dict, config_to_dict
@@ -152,49 +150,6 @@ def patches_to_depth(
 
 
 # -- the shared flow-matching objective ------------------------------------------------------
-def flow_matching_loss(
-    denoiser: DiT,
-    x0: torch.Tensor,
-    sources: Sequence[torch.Tensor],
-    pose12: torch.Tensor,
-    *,
-    grid: tuple[int, int],
-    generators: Sequence[torch.Generator],
-    flow: FlowMatchingConfig,
-) -> torch.Tensor:
-    """Velocity MSE of one batch, the objective of :meth:`z3d.model.Z3DModel.flow_loss`.
-
-    One generator per sample draws its σ then its noise, so the noise does not depend on
-    how samples are batched or spread over processes. α comes from the diffused tensor.
-
-    Args:
-        denoiser: the DiT.
-        x0: clean (standardised) signal.
-        sources: the conditioning taps.
-        pose12: relative pose of every target view.
-        grid: the target patch grid.
-        generators: one RNG per sample.
-        flow: schedule settings.
-
-    Returns:
-        The scalar mean squared velocity error (float32).
-
-    Shapes:
-        x0 ``[B, S_tgt, P, C]``, sources ``L x [B, S_src, P_src, C_tap]``, pose12 ``[B, S_tgt, 12]``.
-    """
-    B, S, P, C = x0.shape
-    if len(generators) != B:
-        raise ValueError(f"flow_matching_loss: {len(generators)} generators for a batch of {B}")
-    shift = flow.resolve_shift(num_views=S, num_tokens=P, dim=C)
-    sigma = torch.cat(
-        [sample_training_sigmas(1, shift=shift, config=flow, generator=g) for g in generators]
-    ).to(x0.device)  # [B]
-    noise = torch.stack([torch.randn(S, P, C, generator=g) for g in generators]).to(x0.device)
-    x_t = add_noise(x0, noise, sigma)
-    velocity = denoiser(x_t, sigma, pose12, grid=grid, sources=sources)
-    return torch.mean((velocity.float() - velocity_target(x0, noise)) ** 2)
-
-
 # -- config ----------------------------------------------------------------------------------
 def dd_dit_config(
     *, width: int, depth: int, num_heads: int, patch_size: int = 14, condition: DDCondition = "depth"
