@@ -3,6 +3,7 @@ training run whose loss falls, export/reload, the evaluation and the CLI overrid
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -159,6 +160,26 @@ def test_few_step_training_loss_falls_and_exports(world, tmp_path):
     assert metrics["num_sets"] == 2 and metrics["num_views"] == 4
     assert 0.0 <= metrics["delta1"] <= 1.0 and metrics["abs_rel"] >= 0.0
     assert {"rot_err_deg", "trans_err_deg", "fov_err_deg"} <= set(metrics)
+    # The CLI command scores the same sets and writes them as JSON.
+    from typer.testing import CliRunner
+
+    from z3d.cli.eval_backbone import app
+
+    out_json = tmp_path / "eval.json"
+    args = [
+        "--checkpoint",
+        str(result.model_dir),
+        "--data",
+        str(world),
+        "--views",
+        "2",
+        "--sets-per-scene",
+        "1",
+    ]
+    run = CliRunner().invoke(app, [*args, "--json", str(out_json)])
+    assert run.exit_code == 0, run.output
+    saved = json.loads(out_json.read_text())["results"]["2"]
+    assert saved["delta1"] == pytest.approx(metrics["delta1"])
 
 
 def test_relative_camera_errors():
