@@ -190,15 +190,22 @@ def load_z3d_weights(model: Z3DModel, path: str | Path) -> None:
     load_state_dict_into(_trainable_parts(model), read_state_dict(path), source=str(path))
 
 
-def read_pipeline_config(directory: str | Path) -> tuple[Z3DConfig, PreprocessConfig, dict[str, Any]]:
+def read_pipeline_config(
+    directory: str | Path, *, backbone_dir: str | Path | None = None
+) -> tuple[Z3DConfig, PreprocessConfig, dict[str, Any]]:
     """Read ``config.json`` of a saved pipeline (no weights): ``(config, preprocess, metadata)``.
+
+    Args:
+        directory: the pipeline directory.
+        backbone_dir: where its backbone is (default ``directory/backbone``).
 
     Raises:
         FileNotFoundError: the directory, its config, weights or backbone is missing.
         ValueError: the config is malformed (naming the file and field).
     """
     directory = Path(directory)
-    for needed in (directory / CONFIG_NAME, directory / WEIGHTS_NAME, directory / BACKBONE_DIR / CONFIG_NAME):
+    backbone_dir = Path(backbone_dir) if backbone_dir is not None else directory / BACKBONE_DIR
+    for needed in (directory / CONFIG_NAME, directory / WEIGHTS_NAME, backbone_dir / CONFIG_NAME):
         if not needed.is_file():
             raise FileNotFoundError(f"{needed}: missing (not a saved Z3D pipeline directory?)")
     path = directory / CONFIG_NAME
@@ -317,11 +324,25 @@ class Z3DPipeline:
         *,
         device: torch.device | str = "cpu",
         mixed_precision: Precision = "auto",
+        backbone: nn.Module | None = None,
     ) -> Z3DPipeline:
-        """Load a pipeline saved by :meth:`save_pretrained` (all weights loaded strictly)."""
-        directory = Path(directory)
-        config, preprocess, metadata = read_pipeline_config(directory)
-        backbone = load_pretrained(directory / BACKBONE_DIR, device="cpu")
+        """Load a pipeline (all weights loaded strictly).
+
+        Args:
+            directory: a directory written by :meth:`save_pretrained`, a member of a model
+                bundle (:mod:`z3d.zoo`, sharing the bundle's backbone), or the name of a
+                bundled model: ``"toy"`` (the embedded default, stage 2) or ``"toy-stage1"``.
+            device: where the model goes.
+            mixed_precision: see :class:`Z3DPipeline`.
+            backbone: an already loaded copy of the pipeline's 3DFM to share (its config
+                must match; the pipeline's own backbone weights are then not read).
+        """
+        from z3d.zoo import resolve_pipeline
+
+        directory, backbone_dir = resolve_pipeline(directory)
+        config, preprocess, metadata = read_pipeline_config(directory, backbone_dir=backbone_dir)
+        if backbone is None:
+            backbone = load_pretrained(backbone_dir, device="cpu")
         with torch.random.fork_rng(devices=[]):  # the throwaway random init leaves global RNG alone
             model = Z3DModel(config, backbone)
         load_z3d_weights(model, directory / WEIGHTS_NAME)

@@ -88,6 +88,10 @@ def test_view_sets(world):
     torch.testing.assert_close(item.cam_from_world[0], header_cfw)  # anchor first: scene 1, view 1
     with pytest.raises(ValueError, match="num_views"):
         ViewSetDataset(world, "train", num_views=7)
+    with pytest.raises(ValueError, match="overlap_range"):
+        ViewSetDataset(world, "train", num_views=2, overlap_range=(0.5, 0.2))
+    with pytest.raises(FileNotFoundError, match="ood"):
+        ViewSetDataset(world, "ood", num_views=2)
 
 
 def test_normalize_to_first_view(world):

@@ -37,6 +37,9 @@ def backbone(
     split: str = typer.Option("test", "--split", help="train | test | ood"),
     views: str = typer.Option("1,2,4", "--views", help="comma-separated views per input set"),
     sets_per_scene: int = typer.Option(4, "--sets-per-scene", min=1, help="anchor views per scene"),
+    overlap: str = typer.Option(
+        "0.1,0.95", "--overlap", help="'LO,HI' co-visibility of the views with the anchor"
+    ),
     seed: int = typer.Option(0, "--seed", help="seed of the view choice"),
     threads: int | None = typer.Option(None, "--threads", min=1, help="torch CPU threads"),
     json_out: Path | None = typer.Option(None, "--json", help="also write the metrics here"),
@@ -55,13 +58,19 @@ def backbone(
         torch.set_num_threads(threads)
     counts = _parse_views(views)
     try:
+        lo, hi = (float(v) for v in overlap.split(","))
+    except ValueError:
+        raise typer.BadParameter(f"--overlap: expected 'LO,HI', got {overlap!r}") from None
+    try:
         model = load_backbone(checkpoint)
         results = {
             s: evaluate_backbone(
                 model,
                 str(data),
                 split,
-                config=BackboneEvalConfig(num_views=s, sets_per_scene=sets_per_scene, seed=seed),
+                config=BackboneEvalConfig(
+                    num_views=s, sets_per_scene=sets_per_scene, overlap_range=(lo, hi), seed=seed
+                ),
             )
             for s in counts
         }
@@ -76,7 +85,9 @@ def backbone(
         (TRANS_ERR, "transl. dir. err (°)"),
         (FOV_ERR, "FoV err (°)"),
     ]
-    table = Table(title=f"{checkpoint} on {data}/{split} (depth aligned per view, IRLS)")
+    table = Table(
+        title=f"{checkpoint} on {data}/{split}, overlap [{lo}, {hi}) (depth aligned per view, IRLS)"
+    )
     table.add_column("views")
     table.add_column("#views scored")
     for _, label in columns:
@@ -87,5 +98,14 @@ def backbone(
     Console().print(table)
     if json_out is not None:
         write_json_atomic(
-            json_out, {"checkpoint": str(checkpoint), "data": str(data), "split": split, "results": results}
+            json_out,
+            {
+                "checkpoint": str(checkpoint),
+                "data": str(data),
+                "split": split,
+                "overlap_range": [lo, hi],
+                "sets_per_scene": sets_per_scene,
+                "seed": seed,
+                "results": results,
+            },
         )

@@ -11,9 +11,12 @@ import typer
 
 from z3d.cli import (
     analyze,
+    bundle,
     convert,
     data,
-    eval_backbone,
+    demo,
+    evaluate,
+    figures,
     info,
     predict,
     probe,
@@ -30,10 +33,13 @@ app = typer.Typer(
     add_completion=False,
 )
 
+app.command("bundle")(bundle.bundle)
+app.command("demo")(demo.demo)
 app.command("info")(info.info)
 app.command("convert")(convert.convert)
 app.command("predict")(predict.predict)
 app.command("features")(train_z3d.features_command)
+app.command("figures")(figures.figures)
 
 # `z3d train backbone | z3d | dd | lvsm`: one group, one loop.
 train.app.command("z3d")(train_z3d.z3d_command)
@@ -43,7 +49,7 @@ app.add_typer(train.app, name="train")
 
 app.add_typer(world.app, name="world")
 app.add_typer(data.app, name="data")
-app.add_typer(eval_backbone.app, name="eval")
+app.add_typer(evaluate.app, name="eval")
 app.add_typer(probe.app, name="probe")
 app.add_typer(analyze.app, name="analyze")
 

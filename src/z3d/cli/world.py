@@ -33,6 +33,9 @@ def generate(
         help="folder of Sweet Home 3D .sh3f files (default: $Z3D_FURNITURE_DIR or Debian's)",
     ),
     no_furniture: bool = typer.Option(False, "--no-furniture", help="use procedural primitives only"),
+    collections: str | None = typer.Option(
+        None, "--collections", help="comma-separated furniture collections (default: the split's)"
+    ),
 ) -> None:
     """Render furnished rooms to the common scene format, in parallel, with a progress bar."""
     import logging
@@ -70,6 +73,9 @@ def generate(
         width=width or res,
         height=height or res,
         furniture_root=root,
+        collections=None
+        if collections is None
+        else tuple(c.strip() for c in collections.split(",") if c.strip()),
         trajectory=replace(TrajectoryConfig(), fov_deg=fov),
         render=replace(RenderConfig(), ldi_layers=ldi_layers),
     )

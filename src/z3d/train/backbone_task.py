@@ -84,6 +84,8 @@ class ViewSetDataset(Dataset):
             raise ValueError(f"num_views: must be >= 1, got {num_views}")
         if length is not None and length < 1:
             raise ValueError(f"length: must be positive, got {length}")
+        if not 0.0 <= overlap_range[0] < overlap_range[1] <= 1.0:
+            raise ValueError(f"overlap_range: need 0 <= lo < hi <= 1, got {overlap_range}")
         self.root, self.split = Path(root), split
         self.num_views, self.overlap_range = num_views, overlap_range
         self.seed, self.length = seed, length

@@ -60,6 +60,8 @@ class WorldConfig:
         furniture_root: folder of ``.sh3f`` files, ``"auto"`` (``$Z3D_FURNITURE_DIR`` or the
             Debian location) or ``None`` to force procedural furniture.
         cache_dir: furniture mesh cache (``None``: ``$Z3D_CACHE/furniture`` or ``~/.cache``).
+        collections: furniture collections to draw from (``None``: the split's, see
+            ``SPLIT_COLLECTIONS``); e.g. ``("BlendSwap-CC-0",)`` for public-domain models only.
         monastery_every: in the ood split, every k-th scene is the monastery when available (0: never).
         room: room-shell sampling.
         layout: furniture placement.
@@ -74,6 +76,7 @@ class WorldConfig:
     height: int = 112
     furniture_root: str | None = "auto"
     cache_dir: str | None = None
+    collections: tuple[str, ...] | None = None
     monastery_every: int = 4
     room: RoomConfig = field(default_factory=RoomConfig)
     layout: LayoutConfig = field(default_factory=LayoutConfig)
@@ -127,7 +130,8 @@ def furniture_library(config: WorldConfig) -> FurnitureLibrary | ProceduralLibra
     root = resolve_furniture_root(config.furniture_root)
     if root is None:
         return ProceduralLibrary(seed=SPLIT_CODES[config.split])
-    return _sweethome_library(str(root), SPLIT_COLLECTIONS[config.split], config.cache_dir)
+    collections = config.collections if config.collections is not None else SPLIT_COLLECTIONS[config.split]
+    return _sweethome_library(str(root), tuple(collections), config.cache_dir)
 
 
 def uses_fallback(config: WorldConfig) -> bool:

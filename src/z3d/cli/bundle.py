@@ -1,0 +1,63 @@
+"""``z3d bundle``: pack a backbone, trained models and demo scenes into one model bundle."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+
+def pack_scenes(src_root: Path, dst_root: Path, *, split: str = "test") -> list[Path]:
+    """Copy the mined scenes of ``src_root/split`` without LDI / instance arrays, plus attribution.
+
+    Only what the demo reads travels: RGB, depth, cameras, overlap and mined sequences.
+    """
+    from dataclasses import replace
+
+    from z3d.data.scene import list_scenes, read_scene, write_scene
+    from z3d.world.attribution import write_attribution_file
+
+    written = []
+    for scene_dir in list_scenes(src_root, split):
+        scene = read_scene(scene_dir, mmap=False, load_ldi=False)
+        if not scene.sequences:
+            raise ValueError(f"{scene_dir}: no mined sequences (run `z3d data mine` first)")
+        slim = replace(scene, ldi=None, instance=None, mesh_path=None, scene_dir=None)
+        written.append(write_scene(slim, dst_root))
+    if not written:
+        raise ValueError(f"{src_root / split}: no scenes")
+    write_attribution_file(dst_root)
+    return written
+
+
+def bundle(
+    out: Path = typer.Option(..., "--out", help="bundle directory to write (replaced)"),
+    backbone: Path = typer.Option(..., "--backbone", help="z3d backbone directory"),
+    z3d_1to1: Path | None = typer.Option(None, "--z3d-1to1", help="Z3D stage-1 model directory"),
+    z3d_2to4: Path | None = typer.Option(None, "--z3d-2to4", help="Z3D stage-2 model directory"),
+    dd_1to1: Path | None = typer.Option(None, "--dd-1to1", help="DD stage-1 model directory"),
+    dd_2to4: Path | None = typer.Option(None, "--dd-2to4", help="DD stage-2 model directory"),
+    lvsm: Path | None = typer.Option(None, "--lvsm", help="LVSM model directory"),
+    scenes: Path | None = typer.Option(None, "--scenes", help="mined dataset root whose test scenes to ship"),
+    fp16: bool = typer.Option(True, "--fp16/--fp32", help="store floating weights as float16"),
+) -> None:
+    """Write a model bundle (see z3d.zoo): one backbone, the models, optionally demo scenes."""
+    import torch
+
+    from z3d.zoo import write_bundle
+
+    models = {
+        k: v
+        for k, v in {
+            "z3d_1to1": z3d_1to1, "z3d_2to4": z3d_2to4, "dd_1to1": dd_1to1, "dd_2to4": dd_2to4, "lvsm": lvsm,
+        }.items()
+        if v is not None
+    }  # fmt: skip
+    try:
+        result = write_bundle(out, backbone=backbone, models=models, dtype=torch.float16 if fp16 else None)
+        if scenes is not None:
+            pack_scenes(scenes, result.root / "scenes")
+    except (FileNotFoundError, ValueError) as err:
+        raise typer.BadParameter(str(err)) from None
+    size = sum(p.stat().st_size for p in result.root.rglob("*") if p.is_file())
+    typer.echo(f"wrote {result.root} ({', '.join(result.models)}; {size / 1e6:.1f} MB)")

@@ -1,0 +1,123 @@
+"""``z3d eval``: every method on a dataset's mined sequences -> JSONL, means, paper tables.
+
+``z3d eval --checkpoint DIR --data DIR --protocol 1to1|2to4 [--gt true|3dfm] --out DIR``
+runs the runner (:mod:`z3d.eval.runner`); ``z3d eval backbone`` scores a 3DFM alone.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from z3d.cli import eval_backbone
+
+app = typer.Typer(
+    name="eval",
+    help=(
+        "Evaluate Z3D and the baselines on mined sequences (z3d eval --checkpoint ... --data ... "
+        "--protocol ... --out ...), or a backbone (z3d eval backbone)."
+    ),
+    invoke_without_command=True,
+    add_completion=False,
+)
+app.command("backbone")(eval_backbone.backbone)
+
+
+def _split_list(text: str, option: str) -> tuple[str, ...]:
+    items = tuple(t.strip() for t in text.split(",") if t.strip())
+    if not items:
+        raise typer.BadParameter(f"{option}: expected a comma-separated list, got {text!r}")
+    return items
+
+
+def _available_methods(sources, requested: str | None) -> tuple[str, ...]:
+    from z3d.eval.methods import DD, LVSM, METHOD_NAMES, Z3D
+
+    if requested is not None:
+        return _split_list(requested, "--methods")
+    have = {Z3D: sources.z3d, DD: sources.dd, LVSM: sources.lvsm}
+    return tuple(m for m in METHOD_NAMES if have.get(m, True) is not None)
+
+
+@app.callback()
+def run(
+    ctx: typer.Context,
+    checkpoint: str | None = typer.Option(
+        None, "--checkpoint", help="a model bundle, 'toy' (the bundled models) or a Z3D pipeline directory"
+    ),
+    data: Path | None = typer.Option(None, "--data", help="dataset root with mined scenes"),
+    protocol: str = typer.Option("1to1", "--protocol", help="1to1 | 2to4"),
+    gt: str = typer.Option("true", "--gt", help="true (dataset depth) | 3dfm (pseudo-GT)"),
+    out: Path | None = typer.Option(None, "--out", help="output directory (reruns resume)"),
+    split: str = typer.Option("test", "--split", help="test | ood | ..."),
+    buckets: str = typer.Option("high,low", "--buckets", help="overlap buckets of the mined sequences"),
+    methods: str | None = typer.Option(
+        None,
+        "--methods",
+        help="comma list of Z3D, DD, LVSM+3DFM, Reprojection, '3DFM oracle' (default: all available)",
+    ),
+    dd: Path | None = typer.Option(None, "--dd", help="a DD model directory (overrides the bundle's)"),
+    lvsm: Path | None = typer.Option(None, "--lvsm", help="an LVSM model directory (overrides the bundle's)"),
+    num_steps: int = typer.Option(50, "--num-steps", min=1, help="Euler steps of Z3D and DD"),
+    samples: int = typer.Option(1, "--samples", min=1, help="samples averaged per target (Z3D, DD)"),
+    max_per_scene: int | None = typer.Option(
+        None, "--max-per-scene", min=1, help="first N sequences per scene and bucket"
+    ),
+    max_per_bucket: int | None = typer.Option(
+        None, "--max-per-bucket", min=1, help="first N sequences per bucket"
+    ),
+    seed: int = typer.Option(0, "--seed", help="noise seed (sample i uses seed + i)"),
+    save_predictions: int = typer.Option(
+        4, "--save-predictions", min=0, help="records per bucket for figures"
+    ),
+    pc_protocol: str = typer.Option(
+        "aligned", "--pc-protocol", help="aligned | spann3r (median scale + ICP)"
+    ),
+    threads: int | None = typer.Option(None, "--threads", min=1, help="torch CPU threads"),
+) -> None:
+    """Run the evaluation when no subcommand is given."""
+    if ctx.invoked_subcommand is not None:
+        return
+    missing = [n for n, v in (("--checkpoint", checkpoint), ("--data", data), ("--out", out)) if v is None]
+    if missing:
+        raise typer.BadParameter(f"missing {', '.join(missing)} (see z3d eval --help)")
+    import torch
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn, TimeRemainingColumn
+
+    from z3d.eval.loading import build_methods, method_sources
+    from z3d.eval.metrics.pointcloud import PointCloudConfig, spann3r_config
+    from z3d.eval.runner import EvalConfig, count_samples, evaluate
+    from z3d.eval.tables import format_markdown, summarize
+
+    if threads:
+        torch.set_num_threads(threads)
+    try:
+        pc = spann3r_config() if pc_protocol == "spann3r" else PointCloudConfig(protocol=pc_protocol)  # type: ignore[arg-type]
+        config = EvalConfig(
+            protocol=protocol, split=split, buckets=_split_list(buckets, "--buckets"), gt=gt,  # type: ignore[arg-type]
+            max_per_scene=max_per_scene, max_per_bucket=max_per_bucket, seed=seed, save_predictions=save_predictions, pointcloud=pc,
+        )  # fmt: skip
+        sources = method_sources(checkpoint, protocol=protocol, dd=dd, lvsm=lvsm)
+        names = _available_methods(sources, methods)
+        built, backbone = build_methods(sources, names=names, num_steps=num_steps, num_samples=samples)
+        total = count_samples(data, config)
+    except (ValueError, FileNotFoundError, KeyError) as err:
+        raise typer.BadParameter(str(err)) from None
+    console = Console()
+    console.print(
+        f"{len(built)} methods ({', '.join(names)}) on {total} {protocol} samples of {data}/{split}"
+    )
+    columns = (BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn())
+    with Progress("[progress.description]{task.description}", *columns, console=console) as bar:
+        task = bar.add_task(f"eval {split} {protocol}", total=total)
+        rows = evaluate(
+            built, data, out, config=config, backbone=backbone,
+            progress=lambda done, _total: bar.update(task, completed=done),
+        )  # fmt: skip
+    rows = [r for r in rows if r["split"] == split and r["protocol"] == protocol and r["gt"] == gt]
+    title = f"{split}, {protocol}, GT: {gt} ({checkpoint})"
+    table = summarize(rows, out, title=title)
+    console.print(format_markdown(table, title=title), markup=False, soft_wrap=True)
+    console.print(f"wrote {out / 'samples.jsonl'}, {out / 'table.md'}, {out / 'table.tex'}")

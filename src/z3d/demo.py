@@ -1,0 +1,131 @@
+"""``z3d demo``: the embedded default end to end, on the bundled held-out scenes.
+
+The package ships the ``toy`` model bundle (:mod:`z3d.zoo`: a tiny VGGT trained on the toy
+world, Z3D stage 1 and 2, DD stage 1 and 2, LVSM) and a few pre-rendered held-out rooms
+furnished only with public-domain (CC0) models (``z3d/assets/toy/scenes``, attribution in
+``ATTRIBUTION.md`` beside them). The demo runs the evaluation runner
+(:mod:`z3d.eval.runner`) for 1→1 and 2→4 with every method, prints the metric table, and
+writes the figures (qualitative grid, depth gradients, point clouds, Z3D's uncertainty from
+several samples) and, per kept sample, colour depth PNGs and ``.ply`` point clouds of the
+predicted targets beside the ground truth.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from z3d.eval.runner import EvalConfig
+
+__all__ = ["DemoConfig", "DemoResult", "demo_scenes_root", "run_demo"]
+
+SCENES_DIR = "scenes"
+
+
+@dataclass(frozen=True, kw_only=True)
+class DemoConfig:
+    """What the demo runs.
+
+    Attributes:
+        bundle: a model bundle directory or a shipped name.
+        scenes: a dataset root with mined ``test`` scenes (None: the bundle's ``scenes/``).
+        protocols: settings to run.
+        max_per_scene: sequences per scene and overlap bucket.
+        max_scenes_records: records (figures / exports) kept per bucket.
+        num_steps: Euler steps of Z3D and DD.
+        num_samples: Z3D samples per target (their spread is the uncertainty map).
+        seed: noise seed.
+    """
+
+    bundle: str = "toy"
+    scenes: str | None = None
+    protocols: tuple[str, ...] = ("1to1", "2to4")
+    max_per_scene: int = 2
+    max_scenes_records: int = 2
+    num_steps: int = 50
+    num_samples: int = 4
+    seed: int = 0
+
+
+@dataclass(frozen=True, kw_only=True)
+class DemoResult:
+    """The tables (per protocol: ``{group: {method: {metric: mean}}}``) and every written file."""
+
+    tables: dict[str, dict]
+    files: list[Path]
+
+
+def demo_scenes_root(bundle_root: Path) -> Path:
+    """The held-out scenes shipped beside a bundle."""
+    return bundle_root / SCENES_DIR
+
+
+def _figures(out: Path, records_dir: Path) -> list[Path]:
+    from z3d.eval.export import export_record
+    from z3d.eval.figures import gradient_maps, pointcloud_renders, qualitative_grid, uncertainty_map
+    from z3d.eval.records import load_record
+
+    records = [load_record(p) for p in sorted(records_dir.glob("*.npz"))]
+    if not records:
+        return []
+    files = [
+        qualitative_grid(records, out / "qualitative.png"),
+        gradient_maps(records, out / "gradients.png"),
+        pointcloud_renders(records, out / "pointclouds.png"),
+    ]
+    if any(r.std for r in records):
+        files.append(uncertainty_map(records, out / "uncertainty.png"))
+    for record in records:
+        files += export_record(record, out / "exports")
+    return files
+
+
+def run_demo(
+    out: str | Path,
+    *,
+    config: DemoConfig | None = None,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> DemoResult:
+    """Run the demo into ``out`` (``<protocol>/`` runner outputs + figures); resumable.
+
+    Args:
+        out: output directory.
+        config: what to run.
+        progress: called with ``(protocol, done, total)`` after each sample.
+    """
+    from z3d.eval.loading import build_methods, method_sources
+    from z3d.eval.runner import evaluate
+    from z3d.eval.tables import summarize
+    from z3d.zoo import resolve_bundle
+
+    config = config or DemoConfig()
+    out = Path(out)
+    bundle = resolve_bundle(config.bundle)
+    scenes = Path(config.scenes) if config.scenes is not None else demo_scenes_root(bundle.root)
+    tables, files = {}, []
+    for protocol in config.protocols:
+        sources = method_sources(bundle.root, protocol=protocol)
+        methods, backbone = build_methods(sources, num_steps=config.num_steps, num_samples=1)
+        for method in methods:  # several samples for Z3D only: its uncertainty map
+            if method.name == "Z3D":
+                method.num_samples = config.num_samples  # type: ignore[attr-defined]
+        eval_config = EvalConfig(
+            protocol=protocol, split="test", max_per_scene=config.max_per_scene,
+            save_predictions=config.max_scenes_records, seed=config.seed,
+        )  # fmt: skip
+        run_dir = out / protocol
+        rows = evaluate(
+            methods, scenes, run_dir, config=eval_config, backbone=backbone,
+            progress=None if progress is None else (lambda d, t, p=protocol: progress(p, d, t)),
+        )  # fmt: skip
+        tables[protocol] = summarize(rows, run_dir, title=f"demo scenes, {protocol}")
+        files += [run_dir / "samples.jsonl", run_dir / "table.md", run_dir / "table.tex"]
+        files += _figures(run_dir / "figures", run_dir / "predictions")
+    return DemoResult(tables=tables, files=files)
+
+
+def default_eval_config() -> EvalConfig:
+    """The runner settings of the demo (for reference in docs and tests)."""
+    cfg = DemoConfig()
+    return EvalConfig(protocol="1to1", split="test", max_per_scene=cfg.max_per_scene, seed=cfg.seed)

@@ -1,0 +1,97 @@
+"""Uncertainty figure: a sampling method's mean depth, its per-pixel std and its actual error."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from z3d.eval.export import depth_range, valid_depth
+from z3d.eval.figures._common import (
+    TargetSelection,
+    check_records,
+    new_figure,
+    robust_max,
+    row_label,
+    save_figure,
+    select_rows,
+    show_map,
+    show_rgb,
+)
+from z3d.eval.records import PredictionRecord
+
+__all__ = ["uncertainty_map"]
+
+
+def uncertainty_map(
+    records: Sequence[PredictionRecord],
+    path: str | Path,
+    *,
+    method: str = "Z3D",
+    max_rows: int = 4,
+    targets: TargetSelection = "first",
+    cmap: str = "turbo",
+    std_cmap: str = "viridis",
+    panel_size: float = 2.0,
+    dpi: int = 100,
+) -> Path:
+    """Per row: target RGB, GT depth, ``method``'s mean depth, its std, and its ``|error|``.
+
+    Only records holding both ``pred__<method>`` and ``std__<method>`` are drawn. GT and mean
+    share the row's GT 2–98 % depth range; std and ``|mean - GT|`` share one scale, ``[0, p98]``
+    of both pooled over the row's valid GT pixels, so a calibrated std looks like the error.
+    Pixels without GT are black.
+
+    Args:
+        records: Saved predictions.
+        path: Output PNG.
+        method: The method whose samples gave the std (``std__<method>``).
+        max_rows: Most rows drawn.
+        targets: ``first`` target view of each record, or ``all`` of them.
+        cmap: Depth colour map.
+        std_cmap: Colour map of std and error.
+        panel_size: Panel side in inches.
+        dpi: PNG resolution.
+
+    Returns:
+        ``path``; the PNG is ``5 * panel_size * dpi`` by ``rows * panel_size * dpi`` pixels.
+
+    Raises:
+        ValueError: with no record, or when no record has ``std__<method>``.
+
+    Shapes:
+        per record: target_images [S_tgt, 3, H, W]; gt_depth, ``depth[method]``,
+        ``std[method]`` [S_tgt, H, W].
+    """
+    check_records(records, figure="uncertainty_map")
+    with_std = [r for r in records if method in r.std and method in r.depth]
+    if not with_std:
+        carried = sorted({m for r in records for m in r.std})
+        raise ValueError(
+            f"uncertainty_map: no record has std__{method} with pred__{method} "
+            f"(records carry a std for: {carried or 'no method'})"
+        )
+    rows = select_rows(with_std, max_rows=max_rows, targets=targets)
+    fig = new_figure(num_rows=len(rows), num_cols=5, panel_size=panel_size, dpi=dpi)
+    axes = fig.subplots(len(rows), 5, squeeze=False)
+    for r, (record, k) in enumerate(rows):
+        titles = ("target", "GT", f"{method} mean", f"{method} std", "|error|") if r == 0 else (None,) * 5
+        gt, mean, std = record.gt_depth[k], record.depth[method][k], record.std[method][k]  # [H, W] each
+        gt_ok = valid_depth(gt, record.gt_valid[k])  # [H, W]
+        pred_ok = gt_ok & valid_depth(mean)
+        error = np.abs(mean - gt)  # [H, W]
+        std_ok = gt_ok & np.isfinite(std)
+        vmin, vmax = depth_range(gt, gt_ok)
+        spread_max = robust_max([error[pred_ok], std[std_ok]], percentile=98.0)
+        show_rgb(axes[r, 0], record.target_images[k], title=titles[0])
+        axes[r, 0].set_ylabel(row_label(record, k), fontsize=8)
+        depth_image = show_map(axes[r, 1], gt, gt_ok, vmin=vmin, vmax=vmax, cmap=cmap, title=titles[1])
+        show_map(axes[r, 2], mean, pred_ok, vmin=vmin, vmax=vmax, cmap=cmap, title=titles[2])
+        show_map(axes[r, 3], std, std_ok, vmin=0.0, vmax=spread_max, cmap=std_cmap, title=titles[3])
+        spread_image = show_map(
+            axes[r, 4], error, pred_ok, vmin=0.0, vmax=spread_max, cmap=std_cmap, title=titles[4]
+        )
+        fig.colorbar(depth_image, ax=list(axes[r, 1:3]), shrink=0.8, pad=0.01)
+        fig.colorbar(spread_image, ax=list(axes[r, 3:]), shrink=0.8, pad=0.01)
+    return save_figure(fig, path)

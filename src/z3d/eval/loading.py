@@ -1,0 +1,118 @@
+"""Building the evaluated methods from a checkpoint: a model bundle, a bundled name, or a pipeline.
+
+``--checkpoint`` of ``z3d eval`` is one of:
+
+- a bundle directory (:mod:`z3d.zoo`) or the name of a shipped one (``toy``): its backbone is
+  loaded once and shared; Z3D and DD use the model of the protocol's stage (``*_1to1`` for
+  1→1, ``*_2to4`` for 2→4, falling back to the other stage when one is missing), LVSM the
+  bundle's ``lvsm/``;
+- a Z3D pipeline directory (``z3d train z3d``'s ``model/``): Z3D, reprojection and the oracle
+  with its backbone; DD and LVSM come from ``--dd`` / ``--lvsm`` when given.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from torch import nn
+
+from z3d.eval.methods import (
+    DD,
+    LVSM,
+    METHOD_NAMES,
+    ORACLE,
+    REPROJECTION,
+    Z3D,
+    DepthDiffusionMethod,
+    EvalMethod,
+    LVSMMethod,
+    OracleMethod,
+    ReprojectionMethod,
+    Z3DMethod,
+)
+
+__all__ = ["MethodSources", "build_methods", "method_sources"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class MethodSources:
+    """Where each model comes from (None: not available)."""
+
+    backbone: Path
+    z3d: Path | None
+    dd: Path | None
+    lvsm: Path | None
+
+
+def _stage_key(models: dict[str, Path], family: str, protocol: str) -> Path | None:
+    order = ("1to1", "2to4") if protocol == "1to1" else ("2to4", "1to1")
+    for stage in order:
+        if f"{family}_{stage}" in models:
+            return models[f"{family}_{stage}"]
+    return None
+
+
+def method_sources(
+    checkpoint: str | Path, *, protocol: str, dd: Path | None = None, lvsm: Path | None = None
+) -> MethodSources:
+    """Resolve ``checkpoint`` (+ explicit ``dd`` / ``lvsm`` directories) to model directories."""
+    from z3d.zoo import BUNDLE_NAME, NAMED_BUNDLES, read_bundle, resolve_bundle, resolve_pipeline
+
+    path = Path(checkpoint)
+    if (path / BUNDLE_NAME).is_file() or (not path.exists() and str(checkpoint) in NAMED_BUNDLES):
+        bundle = resolve_bundle(checkpoint) if not (path / BUNDLE_NAME).is_file() else read_bundle(path)
+        return MethodSources(
+            backbone=bundle.backbone_dir,
+            z3d=_stage_key(bundle.models, "z3d", protocol),
+            dd=dd or _stage_key(bundle.models, "dd", protocol),
+            lvsm=lvsm or bundle.models.get("lvsm"),
+        )
+    pipeline_dir, backbone_dir = resolve_pipeline(checkpoint)
+    return MethodSources(backbone=backbone_dir, z3d=pipeline_dir, dd=dd, lvsm=lvsm)
+
+
+def build_methods(
+    sources: MethodSources,
+    *,
+    names: tuple[str, ...] = METHOD_NAMES,
+    num_steps: int = 50,
+    num_samples: int = 1,
+    device: str = "cpu",
+) -> tuple[list[EvalMethod], nn.Module]:
+    """Load the requested methods (sharing one backbone); returns them and the backbone.
+
+    Raises:
+        ValueError: an unknown method name, or a requested method whose model is missing.
+    """
+    from z3d.backbones.checkpoint import load_pretrained
+    from z3d.baselines.depth_diffusion import load_depth_diffusion
+    from z3d.baselines.lvsm import LVSMPlus3DFM, load_lvsm
+    from z3d.pipeline import Z3DPipeline
+
+    unknown = [n for n in names if n not in METHOD_NAMES]
+    if unknown:
+        raise ValueError(f"methods: unknown {unknown} (known: {', '.join(METHOD_NAMES)})")
+    needs = {Z3D: sources.z3d, DD: sources.dd, LVSM: sources.lvsm}
+    missing = [n for n in names if n in needs and needs[n] is None]
+    if missing:
+        raise ValueError(
+            f"methods: no model for {missing} in the checkpoint (pass --dd / --lvsm, or leave them out "
+            "with --methods)"
+        )
+    backbone = load_pretrained(sources.backbone, device=device)
+    methods: list[EvalMethod] = []
+    for name in names:
+        if name == Z3D:
+            pipeline = Z3DPipeline.from_pretrained(sources.z3d, device=device, backbone=backbone)
+            methods.append(Z3DMethod(pipeline, num_steps=num_steps, num_samples=num_samples))
+        elif name == DD:
+            model = load_depth_diffusion(sources.dd, backbone=backbone, device=device)
+            methods.append(DepthDiffusionMethod(model, num_steps=num_steps, num_samples=num_samples))
+        elif name == LVSM:
+            methods.append(LVSMMethod(LVSMPlus3DFM(load_lvsm(sources.lvsm, device=device), backbone)))
+        elif name == REPROJECTION:
+            methods.append(ReprojectionMethod(backbone))
+        elif name == ORACLE:
+            methods.append(OracleMethod(backbone))
+    return methods, backbone

@@ -1,0 +1,363 @@
+"""The evaluation runner: every method on the mined sequences of a dataset, resumable.
+
+For a protocol ``k``to``m`` (``1to1`` or ``2to4``) and each overlap bucket (``high``,
+``low``), the samples are the scenes' mined sequences ``"{k}to{m}:{bucket}"`` in their
+stored order (optionally the first ``max_per_bucket``). Each method predicts the target
+depth of each sample (:mod:`z3d.eval.methods`); per target view the depth is aligned to the
+ground truth by IRLS scale and shift (DECISIONS §13) and scored (AbsRel, δ<1.25 /
+1.25² / 1.25³, RMSE); the sample's target views form one point cloud for Accuracy /
+Completion (§14); the depth-gradient statistics of the aligned prediction are compared with
+the ground truth's (the smoothness figure); reprojection also records the fraction of
+target pixels no source saw.
+
+Ground truth (``gt``): ``true`` uses the dataset's depth; ``3dfm`` the 3DFM's depth of the
+real target images seen after the sources (DECISIONS §15), on the pixels where the dataset
+has depth; the oracle is then the ground truth itself and is skipped.
+
+Outputs in ``out``: ``samples.jsonl`` (one line per sample and method, appended and flushed
+as they finish; a rerun skips the pairs already there and drops a torn last line),
+``predictions/<sample>.npz`` for the first ``save_predictions`` samples of each bucket (the
+input of ``z3d figures``), and :func:`summarize` writes the means and tables.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from z3d.data.dataset import SceneDataset
+from z3d.data.sample import Z3DSample
+from z3d.eval.methods import EvalMethod, MethodOutput, joint_3dfm_depth
+from z3d.eval.metrics.alignment import AlignmentConfig, align_with_config
+from z3d.eval.metrics.depth import depth_metrics
+from z3d.eval.metrics.gradients import compare_depth_gradients
+from z3d.eval.metrics.names import NUM_VALID
+from z3d.eval.metrics.pointcloud import PointCloudConfig, evaluate_pointcloud
+from z3d.eval.records import PredictionRecord, save_record
+from z3d.model import source_depth_scale
+from z3d.utils.io import atomic_path
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "HOLE_FRACTION",
+    "SAMPLES_NAME",
+    "EvalConfig",
+    "GroundTruth",
+    "evaluate",
+    "iter_samples",
+    "read_results",
+    "sample_id",
+    "score_prediction",
+]
+
+GroundTruth = Literal["true", "3dfm"]
+SAMPLES_NAME = "samples.jsonl"
+PREDICTIONS_DIR = "predictions"
+HOLE_FRACTION = "hole_fraction"
+_PROTOCOLS = {"1to1": (1, 1), "2to4": (2, 4)}
+
+
+@dataclass(frozen=True, kw_only=True)
+class EvalConfig:
+    """What is evaluated, and how.
+
+    Attributes:
+        protocol: ``1to1`` or ``2to4`` (sources to targets).
+        split: dataset split (``test``, ``ood``, ...).
+        buckets: overlap buckets of the mined sequences.
+        gt: ``true`` (dataset depth) or ``3dfm`` (pseudo-GT, DECISIONS §15).
+        max_per_scene: at most this many sequences per scene and bucket (None: all), the
+            first ones in mined order.
+        max_per_bucket: then at most this many per bucket (None: all), taken in order.
+        resolution: ``(H, W)`` the views are resized to (None: as stored).
+        seed: noise seed; sample ``i`` of the run uses ``seed + i`` for every method.
+        save_predictions: records written per bucket for the figures.
+        alignment: the per-view depth alignment (DECISIONS §13).
+        pointcloud: the point-cloud protocol (DECISIONS §14).
+    """
+
+    protocol: str = "1to1"
+    split: str = "test"
+    buckets: tuple[str, ...] = ("high", "low")
+    gt: GroundTruth = "true"
+    max_per_scene: int | None = None
+    max_per_bucket: int | None = None
+    resolution: tuple[int, int] | None = None
+    seed: int = 0
+    save_predictions: int = 4
+    alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
+    pointcloud: PointCloudConfig = field(default_factory=PointCloudConfig)
+
+    def __post_init__(self) -> None:
+        if self.protocol not in _PROTOCOLS:
+            raise ValueError(f"protocol: expected one of {tuple(_PROTOCOLS)}, got {self.protocol!r}")
+        if self.gt not in ("true", "3dfm"):
+            raise ValueError(f"gt: expected 'true' or '3dfm', got {self.gt!r}")
+        for name in ("max_per_scene", "max_per_bucket"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ValueError(f"{name}: must be >= 1, got {value}")
+        if not self.buckets:
+            raise ValueError("buckets: need at least one bucket")
+
+
+def sample_id(meta: dict[str, Any]) -> str:
+    """``<split>_<scene>_<bucket>_s<src…>_t<tgt…>``: unique per sequence, safe as a file name."""
+    src = "-".join(str(i) for i in meta["source_idx"])
+    tgt = "-".join(str(i) for i in meta["target_idx"])
+    return f"{meta['split']}_{meta['scene']}_{meta['bucket']}_s{src}_t{tgt}"
+
+
+def _bucket_dataset(root: str | Path, config: EvalConfig, bucket: str) -> SceneDataset:
+    k, m = _PROTOCOLS[config.protocol]
+    try:
+        return SceneDataset(
+            root, config.split, num_sources=k, num_targets=m,
+            sequence_key=f"{config.protocol}:{bucket}", resolution=config.resolution, load_ldi=False,
+        )  # fmt: skip
+    except ValueError as err:
+        raise ValueError(f"{Path(root) / config.split}: {err} (run `z3d data mine` first?)") from err
+
+
+def _selected(dataset: SceneDataset, config: EvalConfig) -> list[int]:
+    """Indices kept by ``max_per_scene`` then ``max_per_bucket`` (the dataset is scene-major)."""
+    picked, per_scene = [], {}
+    for index, scene_idx in enumerate(dataset.pool_scene.tolist()):
+        if config.max_per_scene is not None and per_scene.get(scene_idx, 0) >= config.max_per_scene:
+            continue
+        per_scene[scene_idx] = per_scene.get(scene_idx, 0) + 1
+        picked.append(index)
+    return picked if config.max_per_bucket is None else picked[: config.max_per_bucket]
+
+
+def iter_samples(root: str | Path, config: EvalConfig) -> Iterator[tuple[str, Z3DSample]]:
+    """``(bucket, sample)`` of every evaluated sequence, in a fixed order."""
+    for bucket in config.buckets:
+        dataset = _bucket_dataset(root, config, bucket)
+        for index in _selected(dataset, config):
+            yield bucket, dataset[index]
+
+
+def count_samples(root: str | Path, config: EvalConfig) -> int:
+    """How many samples :func:`iter_samples` yields."""
+    return sum(len(_selected(_bucket_dataset(root, config, b), config)) for b in config.buckets)
+
+
+# -- scoring ---------------------------------------------------------------------------------
+def _mean(values: Sequence[float]) -> float:
+    return float(np.mean(values))
+
+
+def score_prediction(
+    depth: torch.Tensor,
+    gt_depth: torch.Tensor,
+    gt_valid: torch.Tensor,
+    K: torch.Tensor,
+    cam_from_world: torch.Tensor,
+    *,
+    config: EvalConfig,
+) -> tuple[dict[str, float], torch.Tensor, torch.Tensor]:
+    """Metrics of one sample's prediction, the aligned depth and each view's alignment scale.
+
+    Views without a valid GT pixel are skipped; depth metrics are means over the remaining
+    target views, point-cloud metrics are of their union, gradient metrics pool their pixels.
+
+    Shapes:
+        depth, gt_depth, gt_valid [S_tgt, H, W]; K [S_tgt, 3, 3]; cam_from_world [S_tgt, 4, 4]
+        -> aligned [S_tgt, H, W] (unscored views left as predicted), scales [S_tgt] (1 there).
+    """
+    valid = gt_valid & torch.isfinite(depth)
+    keep = valid.flatten(1).any(1)  # [S_tgt]
+    if not bool(keep.any()):
+        raise ValueError("gt_valid: no target view has a valid pixel")
+    alignment = align_with_config(depth[keep], gt_depth[keep], valid[keep], config=config.alignment)
+    aligned = depth.double().clone()
+    aligned[keep] = alignment.depth
+    scales = torch.ones(depth.shape[0], dtype=torch.float64)
+    scales[keep] = alignment.scale.double()
+    per_view = depth_metrics(alignment.depth, gt_depth[keep], valid[keep])
+    metrics = {name: _mean(v.tolist()) for name, v in per_view.items() if name != NUM_VALID}
+    metrics[NUM_VALID] = float(per_view[NUM_VALID].sum())
+    metrics.update(
+        evaluate_pointcloud(
+            depth[keep], gt_depth[keep], K[keep], cam_from_world[keep], valid[keep], config=config.pointcloud
+        )
+    )
+    with contextlib.suppress(ValueError):  # too few neighbouring valid pixels: no smoothness entry
+        metrics.update(compare_depth_gradients(aligned[keep], gt_depth[keep], valid[keep]))
+    return metrics, aligned.float(), scales
+
+
+def _ground_truth(sample: Z3DSample, config: EvalConfig, pseudo_gt: Callable | None, scale: float):
+    tgt = sample.targets
+    if config.gt == "true":
+        return tgt.depth, tgt.valid
+    if pseudo_gt is None:
+        raise ValueError("gt='3dfm' needs the 3DFM (pseudo_gt)")
+    depth = pseudo_gt(sample.sources.images, tgt.images, scale)  # [S_tgt, H, W]
+    return depth, tgt.valid & (depth > 0) & torch.isfinite(depth)
+
+
+# -- the JSONL log ---------------------------------------------------------------------------
+def read_results(path: str | Path) -> list[dict[str, Any]]:
+    """The complete lines of a ``samples.jsonl`` (a torn last line is ignored)."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    rows = []
+    lines = path.read_text().splitlines()
+    for i, line in enumerate(lines):
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            if i == len(lines) - 1:
+                log.warning("%s: dropping a torn last line", path)
+                continue
+            raise ValueError(f"{path}: line {i + 1} is not valid JSON") from None
+    return rows
+
+
+def _rewrite(path: Path, rows: list[dict[str, Any]]) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def _append(handle, row: dict[str, Any]) -> None:
+    handle.write(json.dumps(row) + "\n")
+    handle.flush()
+    os.fsync(handle.fileno())
+
+
+def _to_numpy(x: torch.Tensor) -> np.ndarray:
+    return x.detach().float().cpu().numpy()
+
+
+def _record(sample: Z3DSample, sid: str, bucket: str, gt, outputs: dict[str, tuple[MethodOutput, Any]]):
+    depth, std, rgb = {}, {}, {}
+    for name, (output, aligned, scales) in outputs.items():
+        depth[name] = _to_numpy(aligned)
+        if output.samples is not None:  # the spread of the samples, in the aligned units
+            spread = output.samples.double().std(0, correction=0)  # [S_tgt, H, W]
+            std[name] = _to_numpy(spread * scales.abs()[:, None, None])
+        if output.rgb is not None:
+            rgb[name] = _to_numpy(output.rgb)
+    meta = {**dict(sample.meta), "sample_id": sid, "bucket": bucket}
+    return PredictionRecord(
+        source_images=_to_numpy(sample.sources.images),
+        target_images=_to_numpy(sample.targets.images),
+        gt_depth=_to_numpy(gt[0] * gt[1]),
+        gt_valid=gt[1].numpy(),
+        K=_to_numpy(sample.targets.K),
+        cam_from_world=_to_numpy(sample.targets.cam_from_world),
+        depth=depth,
+        std=std,
+        rgb=rgb,
+        meta=meta,
+    )
+
+
+def evaluate(
+    methods: Sequence[EvalMethod],
+    root: str | Path,
+    out: str | Path,
+    *,
+    config: EvalConfig,
+    backbone: torch.nn.Module | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Run every method on every sample; returns all rows of ``out/samples.jsonl``.
+
+    Args:
+        methods: the methods, with distinct names.
+        root: dataset root (``<split>/<scene>/`` with mined sequences).
+        out: output directory.
+        config: the protocol.
+        backbone: the 3DFM, needed for ``gt='3dfm'``.
+        progress: called with ``(done, total)`` after each sample.
+    """
+    names = [m.name for m in methods]
+    if len(set(names)) != len(names):
+        raise ValueError(f"methods: duplicate names {names}")
+    if config.gt == "3dfm":
+        methods = [m for m in methods if not m.is_oracle]  # the oracle is the pseudo-GT itself
+    pseudo_gt = None
+    if config.gt == "3dfm":
+        if backbone is None:
+            raise ValueError("backbone: needed for gt='3dfm'")
+
+        def pseudo_gt(src, tgt, scale):
+            return joint_3dfm_depth(backbone, src, tgt, scale=scale, bf16=True)
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / SAMPLES_NAME
+    rows = read_results(path)
+    _rewrite(path, rows)  # drops a torn last line before appending
+    done = {(r["sample_id"], r["method"]) for r in rows}
+    total = count_samples(root, config)
+    saved: dict[str, int] = {}
+    with open(path, "a") as handle:
+        for i, (bucket, sample) in enumerate(iter_samples(root, config)):
+            sid = sample_id(sample.meta)
+            todo = [m for m in methods if (sid, m.name) not in done]
+            keep_record = saved.get(bucket, 0) < config.save_predictions
+            record_path = out / PREDICTIONS_DIR / f"{sid}.npz"
+            if keep_record:
+                saved[bucket] = saved.get(bucket, 0) + 1
+            if todo or (keep_record and not record_path.exists()):
+                rows += _run_sample(
+                    methods if keep_record and not record_path.exists() else todo,
+                    sample, sid, bucket, i, config=config, pseudo_gt=pseudo_gt, handle=handle,
+                    done=done, record_path=record_path if keep_record else None,
+                )  # fmt: skip
+            if progress is not None:
+                progress(i + 1, total)
+    return rows
+
+
+def _run_sample(methods, sample, sid, bucket, index, *, config, pseudo_gt, handle, done, record_path):
+    src0 = sample.sources
+    scale = float(source_depth_scale(src0.depth[None], src0.valid[None])[0])
+    gt = _ground_truth(sample, config, pseudo_gt, scale)
+    tgt = sample.targets
+    new_rows, outputs = [], {}
+    for method in methods:
+        output = method.predict(sample, scale=scale, seed=config.seed + index)
+        metrics, aligned, scales = score_prediction(
+            output.depth, gt[0], gt[1], tgt.K, tgt.cam_from_world, config=config
+        )
+        if output.observed is not None:
+            metrics[HOLE_FRACTION] = float((~output.observed & gt[1]).sum() / gt[1].sum().clamp_min(1))
+        outputs[method.name] = (output, aligned, scales)
+        if (sid, method.name) in done:
+            continue
+        row = {
+            "sample_id": sid,
+            "method": method.name,
+            "dataset": sample.meta.get("dataset"),
+            "split": config.split,
+            "bucket": bucket,
+            "scene": sample.meta["scene"],
+            "protocol": config.protocol,
+            "gt": config.gt,
+            "source_idx": list(sample.meta["source_idx"]),
+            "target_idx": list(sample.meta["target_idx"]),
+            "seed": config.seed + index,
+            **metrics,
+        }
+        _append(handle, row)
+        done.add((sid, method.name))
+        new_rows.append(row)
+    if record_path is not None:
+        save_record(record_path, _record(sample, sid, bucket, gt, outputs))
+    return new_rows

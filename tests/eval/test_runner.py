@@ -1,0 +1,124 @@
+"""The evaluation runner: every method scored, JSONL log, resumability, determinism, pseudo-GT."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from z3d.eval.loading import build_methods, method_sources
+from z3d.eval.methods import METHOD_NAMES, ORACLE, REPROJECTION, Z3D
+from z3d.eval.metrics.names import ABS_REL, ACC_MEAN, COMP_MEAN, DELTA1, GRAD_WASSERSTEIN
+from z3d.eval.records import load_record
+from z3d.eval.runner import (
+    HOLE_FRACTION,
+    SAMPLES_NAME,
+    EvalConfig,
+    evaluate,
+    read_results,
+    score_prediction,
+)
+
+STEPS = 2
+
+
+@pytest.fixture(scope="module")
+def methods_1to1(eval_bundle):
+    sources = method_sources(eval_bundle, protocol="1to1")
+    return build_methods(sources, num_steps=STEPS, num_samples=2)
+
+
+def _config(**kw) -> EvalConfig:
+    return EvalConfig(**{"protocol": "1to1", "max_per_bucket": 2, "save_predictions": 1, **kw})
+
+
+def test_every_method_scored(eval_world, methods_1to1, tmp_path):
+    methods, backbone = methods_1to1
+    rows = evaluate(methods, eval_world, tmp_path, config=_config(), backbone=backbone)
+    samples = {r["sample_id"] for r in rows}
+    assert len(samples) == 4 and len(rows) == 4 * len(METHOD_NAMES)  # 2 buckets x 2
+    for row in rows:
+        for key in (ABS_REL, DELTA1, ACC_MEAN, COMP_MEAN):
+            assert math.isfinite(row[key]), (row["method"], key)
+        assert 0.0 <= row[DELTA1] <= 1.0 and row[ABS_REL] >= 0.0
+        assert (HOLE_FRACTION in row) == (row["method"] == REPROJECTION)
+    assert all(r[GRAD_WASSERSTEIN] >= 0 for r in rows if GRAD_WASSERSTEIN in r)
+    assert read_results(tmp_path / SAMPLES_NAME) == rows
+    records = sorted((tmp_path / "predictions").glob("*.npz"))
+    assert len(records) == 2  # one per bucket
+    record = load_record(records[0])
+    assert set(record.methods) == set(METHOD_NAMES) and set(record.std) >= {Z3D}
+    assert record.gt_depth.shape == (1, 56, 56) and "LVSM+3DFM" in record.rgb
+
+
+def test_resume_and_determinism(eval_world, methods_1to1, tmp_path):
+    methods, backbone = methods_1to1
+    first = evaluate(methods, eval_world, tmp_path / "a", config=_config(), backbone=backbone)
+    # A rerun does nothing new.
+    again = evaluate(methods, eval_world, tmp_path / "a", config=_config(), backbone=backbone)
+    assert again == first
+    # A torn last line (a crash mid-write) is dropped and that pair recomputed identically.
+    path = tmp_path / "a" / SAMPLES_NAME
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(lines[:-1]) + "\n" + lines[-1][:20])
+    resumed = evaluate(methods, eval_world, tmp_path / "a", config=_config(), backbone=backbone)
+    assert resumed == first
+    # A fresh directory with the same seed gives the same numbers; another seed does not.
+    fresh = evaluate(methods, eval_world, tmp_path / "b", config=_config(), backbone=backbone)
+    assert fresh == first
+    other = evaluate(methods, eval_world, tmp_path / "c", config=_config(seed=5), backbone=backbone)
+    z3d = [(r[ABS_REL], o[ABS_REL]) for r, o in zip(first, other) if r["method"] == Z3D]
+    assert any(a != b for a, b in z3d)
+
+
+def test_pseudo_gt_skips_the_oracle(eval_world, methods_1to1, tmp_path):
+    methods, backbone = methods_1to1
+    rows = evaluate(
+        methods, eval_world, tmp_path, config=_config(gt="3dfm", max_per_bucket=1), backbone=backbone
+    )
+    assert {r["method"] for r in rows} == set(METHOD_NAMES) - {ORACLE}
+    assert all(r["gt"] == "3dfm" for r in rows)
+    with pytest.raises(ValueError, match="backbone"):
+        evaluate(methods, eval_world, tmp_path / "x", config=_config(gt="3dfm"))
+
+
+def test_score_prediction_hand_values():
+    """A prediction off by an affine map scores perfectly; an outlier view costs what it should."""
+    gt = torch.full((2, 4, 4), 2.0)
+    gt[:, :, 2:] = 4.0
+    K = torch.tensor([[4.0, 0, 1.5], [0, 4.0, 1.5], [0, 0, 1]]).expand(2, 3, 3)
+    poses = torch.eye(4).expand(2, 4, 4)
+    valid = torch.ones(2, 4, 4, dtype=torch.bool)
+    metrics, aligned, scales = score_prediction(0.5 * gt + 1.0, gt, valid, K, poses, config=EvalConfig())
+    assert metrics[ABS_REL] == pytest.approx(0.0, abs=1e-6) and metrics[DELTA1] == 1.0
+    assert metrics[ACC_MEAN] == pytest.approx(0.0, abs=1e-6)
+    torch.testing.assert_close(scales, torch.full((2,), 2.0, dtype=torch.float64), atol=1e-5, rtol=0)
+    torch.testing.assert_close(aligned, gt, atol=1e-5, rtol=0)
+    # A view without a valid pixel is skipped, not scored as NaN.
+    valid[1] = False
+    metrics, _, scales = score_prediction(0.5 * gt + 1.0, gt, valid, K, poses, config=EvalConfig())
+    assert metrics[ABS_REL] == pytest.approx(0.0, abs=1e-6) and scales[1] == 1.0
+    with pytest.raises(ValueError, match="gt_valid"):
+        score_prediction(gt, gt, torch.zeros_like(valid), K, poses, config=EvalConfig())
+
+
+def test_config_raises():
+    with pytest.raises(ValueError, match="protocol"):
+        EvalConfig(protocol="3to3")
+    with pytest.raises(ValueError, match="gt"):
+        EvalConfig(gt="lidar")  # type: ignore[arg-type]
+
+
+def test_bad_inputs_are_named(eval_bundle, tmp_path):
+    with pytest.raises(FileNotFoundError, match="no such pipeline"):
+        method_sources(tmp_path / "nowhere", protocol="1to1")
+    sources = method_sources(eval_bundle, protocol="2to4")
+    assert sources.dd is not None and sources.dd.name == "dd_1to1"  # falls back to the other stage
+    with pytest.raises(ValueError, match="unknown"):
+        build_methods(sources, names=("Z3D", "NeRF"))
+    # A corrupt samples.jsonl is an error naming the file and line, not silently ignored.
+    path = tmp_path / SAMPLES_NAME
+    path.write_text('{"a": 1}\nnot json\n{"b": 2}\n')
+    with pytest.raises(ValueError, match="line 2"):
+        read_results(path)

@@ -1,0 +1,61 @@
+"""``z3d demo`` and ``z3d eval``: end to end on a tiny random bundle (the bundled toy models: test_toy_bundle)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from z3d.cli.main import app
+from z3d.demo import DemoConfig, run_demo
+from z3d.eval.methods import METHOD_NAMES
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+def test_run_demo_writes_everything(eval_bundle, eval_world, tmp_path):
+    config = DemoConfig(
+        bundle=str(eval_bundle), scenes=str(eval_world), max_per_scene=1, max_scenes_records=1,
+        num_steps=2, num_samples=2,
+    )  # fmt: skip
+    result = run_demo(tmp_path, config=config)
+    assert set(result.tables) == {"1to1", "2to4"}
+    for protocol in ("1to1", "2to4"):
+        assert set(result.tables[protocol]["test/all"]) == set(METHOD_NAMES)
+        figures = tmp_path / protocol / "figures"
+        for name in ("qualitative.png", "gradients.png", "pointclouds.png", "uncertainty.png"):
+            assert (figures / name).stat().st_size > 0, name
+        assert any(p.suffix == ".ply" for p in (figures / "exports").iterdir())
+        assert any(p.suffix == ".png" for p in (figures / "exports").iterdir())
+    assert all(p.exists() for p in result.files)
+
+
+def test_cli_eval_and_demo(eval_bundle, eval_world, tmp_path):
+    runner = CliRunner()
+    args = ["eval", "--checkpoint", str(eval_bundle), "--data", str(eval_world), "--protocol", "2to4",
+            "--out", str(tmp_path / "ev"), "--num-steps", "2", "--max-per-bucket", "1",
+            "--methods", "Z3D,Reprojection"]  # fmt: skip
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert "Reprojection" in (tmp_path / "ev" / "table.md").read_text()
+    rows = [json.loads(line) for line in (tmp_path / "ev" / "samples.jsonl").read_text().splitlines()]
+    assert {r["method"] for r in rows} == {"Z3D", "Reprojection"} and len(rows) == 4
+    # Missing options and unknown methods are named.
+    result = runner.invoke(app, ["eval", "--data", str(eval_world)])
+    assert result.exit_code != 0 and "--checkpoint" in result.output
+    result = runner.invoke(app, [*args[:-1], "Z3D,NeRF"])
+    assert result.exit_code != 0 and "NeRF" in result.output
+    result = runner.invoke(
+        app, ["demo", "--bundle", str(eval_bundle), "--scenes", str(eval_world), "--out", str(tmp_path / "d"),
+              "--num-steps", "1", "--samples", "2", "--max-per-scene", "1", "--protocols", "1to1"],
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert "1to1 on the demo scenes" in result.output and "qualitative.png" in result.output

@@ -1,0 +1,62 @@
+"""Model bundles (z3d.zoo): writing (fp16), reading, resolving members and names, clear errors."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from z3d.pipeline import Z3DPipeline
+from z3d.zoo import BUNDLE_NAME, read_bundle, resolve_bundle, resolve_pipeline, write_bundle
+
+
+def test_bundle_members_share_the_backbone(eval_bundle):
+    bundle = read_bundle(eval_bundle)
+    assert set(bundle.models) == {"z3d_1to1", "z3d_2to4", "dd_1to1", "lvsm"}
+    assert not (bundle.model_dir("z3d_1to1") / "backbone").exists()  # stored once
+    pipe_dir, backbone_dir = resolve_pipeline(bundle.model_dir("z3d_2to4"))
+    assert backbone_dir == bundle.backbone_dir
+    pipe = Z3DPipeline.from_pretrained(pipe_dir)
+    assert pipe.model.backbone.patch_size == 14
+    with pytest.raises(KeyError, match="dd_2to4"):
+        bundle.model_dir("dd_2to4")
+
+
+def test_fp16_bundle_loads_strictly(eval_bundle, tmp_path):
+    src = read_bundle(eval_bundle)
+    out = write_bundle(
+        tmp_path / "half", backbone=src.backbone_dir, models={"z3d_1to1": src.model_dir("z3d_1to1")}
+    )
+    weights = load_file(str(out.model_dir("z3d_1to1") / "model.safetensors"))
+    assert all(v.dtype == torch.float16 for v in weights.values() if v.is_floating_point())
+    assert json.loads((out.root / BUNDLE_NAME).read_text())["dtype"] == "float16"
+    full = Z3DPipeline.from_pretrained(src.model_dir("z3d_1to1"))
+    half = Z3DPipeline.from_pretrained(out.model_dir("z3d_1to1"))
+    for (name, a), (_, b) in zip(
+        full.model.denoiser.state_dict().items(), half.model.denoiser.state_dict().items()
+    ):
+        assert b.dtype == torch.float32, name  # cast back up on load
+        torch.testing.assert_close(b, a.half().float(), rtol=0, atol=0)
+
+
+def test_errors(eval_bundle, tmp_path):
+    with pytest.raises(FileNotFoundError, match="bundle.json"):
+        read_bundle(tmp_path)
+    (tmp_path / BUNDLE_NAME).write_text("{")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        read_bundle(tmp_path)
+    (tmp_path / BUNDLE_NAME).write_text(json.dumps({"format": "z3d-bundle", "models": {"nerf": "x"}}))
+    with pytest.raises(ValueError, match="unknown keys"):
+        read_bundle(tmp_path)
+    with pytest.raises(ValueError, match="unknown keys"):
+        write_bundle(
+            tmp_path / "b", backbone=read_bundle(eval_bundle).backbone_dir, models={"nerf": tmp_path}
+        )
+    assert not (tmp_path / "b").exists()  # nothing half-written
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="no such pipeline"):
+        resolve_pipeline(tmp_path / "empty" / "missing")
+    with pytest.raises(FileNotFoundError):
+        resolve_bundle(tmp_path / "empty" / "missing")
