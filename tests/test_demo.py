@@ -5,20 +5,13 @@ from __future__ import annotations
 import json
 
 import pytest
-import torch
 from typer.testing import CliRunner
 
 from z3d.cli.main import app
 from z3d.demo import DemoConfig, run_demo
 from z3d.eval.methods import METHOD_NAMES
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_run_demo_writes_everything(eval_bundle, eval_world, tmp_path):

@@ -27,13 +27,7 @@ def tiny_pipeline(seed: int = 0) -> Z3DPipeline:
     return Z3DPipeline(model, preprocess=PreprocessConfig(target_size=56), mixed_precision="no")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny models are dispatch-bound: one thread is as fast and never oversubscribes a shared runner."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -27,14 +27,7 @@ from z3d.backbones.vggt_omega import (
 from z3d.heads.dpt import DPTHeadConfig
 from z3d.utils.config import config_from_dict, config_to_dict
 
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    """Tiny models run fastest single-threaded (and don't thrash a shared CPU); restored after."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

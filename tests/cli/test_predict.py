@@ -22,13 +22,7 @@ from z3d.pipeline import PreprocessConfig, Z3DPipeline
 W, H = 56, 42
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny models are dispatch-bound: one thread is as fast and never oversubscribes a shared runner."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _app() -> typer.Typer:

@@ -3,13 +3,9 @@
 from __future__ import annotations
 
 import pytest
-import torch
 
 
 @pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny models are dispatch-bound: one thread is as fast and never oversubscribes the runner."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
+def _single_threaded(one_thread):
+    """Every test below tests/eval uses the root conftest's ``one_thread``."""
     yield
-    torch.set_num_threads(old)

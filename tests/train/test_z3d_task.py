@@ -37,14 +37,7 @@ from z3d.train.z3d_task import (
 )
 from z3d.utils.config import save_config
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny models are dispatch-bound: one thread is as fast and never oversubscribes a shared runner."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _cli(*commands) -> typer.Typer:

@@ -74,6 +74,7 @@ def run(
     pc_protocol: str = typer.Option(
         "aligned", "--pc-protocol", help="aligned | spann3r (median scale + ICP)"
     ),
+    units: str = typer.Option("m", "--units", help="m | mm: the dataset's units (spann3r's ICP threshold)"),
     threads: int | None = typer.Option(None, "--threads", min=1, help="torch CPU threads"),
 ) -> None:
     """Run the evaluation when no subcommand is given."""
@@ -94,7 +95,9 @@ def run(
     if threads:
         torch.set_num_threads(threads)
     try:
-        pc = spann3r_config() if pc_protocol == "spann3r" else PointCloudConfig(protocol=pc_protocol)  # type: ignore[arg-type]
+        if pc_protocol not in ("aligned", "spann3r"):
+            raise ValueError(f"--pc-protocol: expected aligned or spann3r, got {pc_protocol!r}")
+        pc = spann3r_config(units) if pc_protocol == "spann3r" else PointCloudConfig(protocol=pc_protocol)  # type: ignore[arg-type]
         config = EvalConfig(
             protocol=protocol, split=split, buckets=_split_list(buckets, "--buckets"), gt=gt,  # type: ignore[arg-type]
             max_per_scene=max_per_scene, max_per_bucket=max_per_bucket, seed=seed, save_predictions=save_predictions, pointcloud=pc,

@@ -1,0 +1,99 @@
+"""The shipped ``toy`` bundle: it loads strictly, reproduces stored outputs, and the demo runs on it.
+
+The reference outputs in ``tests/data/toy_reference.npz`` were computed from the shipped weights
+with this file's ``_outputs`` (fp32, no autocast, fixed seeds). After retraining, regenerate them
+with ``Z3D_WRITE_REFERENCE=1 python3 -m pytest tests/test_toy_bundle.py -k reference``.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from z3d.backbones.checkpoint import load_pretrained
+from z3d.baselines.depth_diffusion import load_depth_diffusion
+from z3d.baselines.lvsm import LVSMPlus3DFM, load_lvsm
+from z3d.data.dataset import SceneDataset
+from z3d.demo import DemoConfig, demo_scenes_root, run_demo
+from z3d.eval.methods import DepthDiffusionMethod, LVSMMethod, ReprojectionMethod, Z3DMethod
+from z3d.pipeline import Z3DPipeline
+from z3d.zoo import MODEL_KEYS, resolve_bundle
+
+REFERENCE = Path(__file__).parent / "data" / "toy_reference.npz"
+STEPS = 4
+
+
+@pytest.fixture(scope="module")
+def bundle():
+    return resolve_bundle("toy")
+
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def test_bundle_is_complete_and_small(bundle):
+    assert set(bundle.models) == set(MODEL_KEYS)
+    size = sum(p.stat().st_size for p in bundle.root.rglob("*.safetensors"))
+    assert size <= 40e6, f"shipped weights are {size / 1e6:.1f} MB"
+    scenes = sorted((demo_scenes_root(bundle.root) / "test").iterdir())
+    assert 3 <= len(scenes) <= 5 and (demo_scenes_root(bundle.root) / "ATTRIBUTION.md").is_file()
+    text = (demo_scenes_root(bundle.root) / "ATTRIBUTION.md").read_text()
+    assert "Public domain" in text and "Attribution 3.0" not in text  # CC0 furniture only
+
+
+def _outputs(bundle) -> dict[str, np.ndarray]:
+    """Deterministic fp32 outputs of every shipped model on the first demo sample."""
+    sample = SceneDataset(demo_scenes_root(bundle.root), "test", num_sources=1, num_targets=1,
+                          sequence_key="1to1:high")[0]  # fmt: skip
+    scale = float(sample.sources.depth[0][sample.sources.valid[0]].median())
+    backbone = load_pretrained(bundle.backbone_dir)
+    z3d = Z3DPipeline.from_pretrained(bundle.model_dir("z3d_1to1"), backbone=backbone, mixed_precision="no")
+    dd = load_depth_diffusion(bundle.model_dir("dd_1to1"), backbone=backbone)
+    lvsm = LVSMPlus3DFM(load_lvsm(bundle.model_dir("lvsm")), backbone)
+    methods = {
+        "z3d": Z3DMethod(z3d, num_steps=STEPS),
+        "dd": DepthDiffusionMethod(dd, num_steps=STEPS, bf16=False),
+        "lvsm": LVSMMethod(lvsm),
+        "reprojection": ReprojectionMethod(backbone, bf16=False),
+    }
+    return {k: m.predict(sample, scale=scale, seed=0).depth.numpy() for k, m in methods.items()}
+
+
+def test_bundled_weights_reproduce_reference_outputs(bundle):
+    outputs = _outputs(bundle)
+    if os.environ.get("Z3D_WRITE_REFERENCE") == "1":
+        REFERENCE.parent.mkdir(exist_ok=True)
+        np.savez_compressed(REFERENCE, **outputs)
+        pytest.skip(f"wrote {REFERENCE}")
+    with np.load(REFERENCE) as ref:
+        assert set(ref.files) == set(outputs)
+        for key, value in outputs.items():
+            np.testing.assert_allclose(value, ref[key], rtol=1e-4, atol=1e-4 * float(np.abs(ref[key]).max()))
+
+
+def test_from_pretrained_names(bundle):
+    pipe = Z3DPipeline.from_pretrained("toy")
+    stage1 = Z3DPipeline.from_pretrained("toy-stage1")
+    assert pipe.model.config.dit.width == stage1.model.config.dit.width
+    a = dict(pipe.model.denoiser.named_parameters())
+    b = dict(stage1.model.denoiser.named_parameters())
+    assert any(not torch.equal(a[k], b[k]) for k in a)  # two different stages
+
+
+def test_demo_smoke_on_one_scene(bundle, tmp_path):
+    """The demo on one bundled scene with the shipped weights (few steps; the real run uses 50)."""
+    scenes = tmp_path / "one"
+    src = sorted((demo_scenes_root(bundle.root) / "test").iterdir())[0]
+    (scenes / "test").mkdir(parents=True)
+    (scenes / "test" / src.name).symlink_to(src)
+    config = DemoConfig(scenes=str(scenes), max_per_scene=1, max_scenes_records=1, num_steps=3, num_samples=2)
+    result = run_demo(tmp_path / "out", config=config)
+    for protocol in ("1to1", "2to4"):
+        means = result.tables[protocol]["test/all"]
+        assert {"Z3D", "DD", "LVSM+3DFM", "Reprojection", "3DFM oracle"} == set(means)
+        assert all(0 <= m["delta1"] <= 1 for m in means.values())
+        assert (tmp_path / "out" / protocol / "figures" / "qualitative.png").is_file()
