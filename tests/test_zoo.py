@@ -60,3 +60,25 @@ def test_errors(eval_bundle, tmp_path):
         resolve_pipeline(tmp_path / "empty" / "missing")
     with pytest.raises(FileNotFoundError):
         resolve_bundle(tmp_path / "empty" / "missing")
+
+
+def test_cli_bundle_packs_models_and_scenes(eval_bundle, eval_world, tmp_path):
+    from typer.testing import CliRunner
+
+    from z3d.cli.main import app
+    from z3d.data.scene import read_scene_header
+
+    src = read_bundle(eval_bundle)
+    args = ["bundle", "--out", str(tmp_path / "b"), "--backbone", str(src.backbone_dir),
+            "--z3d-1to1", str(src.model_dir("z3d_1to1")), "--lvsm", str(src.model_dir("lvsm")),
+            "--scenes", str(eval_world)]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    out = read_bundle(tmp_path / "b")
+    assert set(out.models) == {"z3d_1to1", "lvsm"}
+    scenes = sorted((out.root / "scenes" / "test").iterdir())
+    assert len(scenes) == 2 and (out.root / "scenes" / "ATTRIBUTION.md").is_file()
+    header = read_scene_header(scenes[0])
+    assert header.sequences and "ldi" not in header.arrays and "instance" not in header.arrays
+    result = CliRunner().invoke(app, [*args[:4], str(tmp_path / "nowhere")])
+    assert result.exit_code != 0 and "nowhere" in result.output

@@ -140,6 +140,11 @@ def test_real_furniture_scene(furniture_root: Path, tmp_path: Path) -> None:
     assert records and all(r.collection in scene.meta["collections"] for r in records)
     ood = furniture_library(replace(config, split="ood"))
     assert ood.collections == ("KatorLegaz",) and {it.collection for it in ood.items} == {"KatorLegaz"}
+    # An explicit collection list (the demo scenes: public-domain models only) overrides the split's.
+    cc0 = replace(config, split="test", collections=("BlendSwap-CC-0",))
+    assert furniture_library(cc0).collections == ("BlendSwap-CC-0",)
+    records = records_from_meta(generate_scene(cc0, 0).meta)
+    assert records and {r.licence for r in records} == {"Public domain"}
 
 
 def test_monastery_only_when_installed(monkeypatch: pytest.MonkeyPatch, tiny_config: WorldConfig) -> None:

@@ -83,6 +83,8 @@ def run(
     missing = [n for n, v in (("--checkpoint", checkpoint), ("--data", data), ("--out", out)) if v is None]
     if missing:
         raise typer.BadParameter(f"missing {', '.join(missing)} (see z3d eval --help)")
+    from dataclasses import replace
+
     import torch
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn, TimeRemainingColumn
@@ -98,6 +100,7 @@ def run(
         if pc_protocol not in ("aligned", "spann3r"):
             raise ValueError(f"--pc-protocol: expected aligned or spann3r, got {pc_protocol!r}")
         pc = spann3r_config(units) if pc_protocol == "spann3r" else PointCloudConfig(protocol=pc_protocol)  # type: ignore[arg-type]
+        pc = replace(pc, max_query_points=20_000)
         config = EvalConfig(
             protocol=protocol, split=split, buckets=_split_list(buckets, "--buckets"), gt=gt,  # type: ignore[arg-type]
             max_per_scene=max_per_scene, max_per_bucket=max_per_bucket, seed=seed, save_predictions=save_predictions, pointcloud=pc,

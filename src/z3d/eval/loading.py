@@ -100,7 +100,7 @@ def build_methods(
             f"methods: no model for {missing} in the checkpoint (pass --dd / --lvsm, or leave them out "
             "with --methods)"
         )
-    backbone = load_pretrained(sources.backbone, device=device)
+    backbone = load_pretrained(sources.backbone, device=device).requires_grad_(False)
     methods: list[EvalMethod] = []
     for name in names:
         if name == Z3D:

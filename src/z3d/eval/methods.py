@@ -103,9 +103,10 @@ def joint_3dfm_depth(
     """
     device = next(backbone.parameters()).device
     images = torch.cat([src_images, tgt_images])[None].to(device)  # [1, S_src + S_tgt, 3, H, W]
-    with torch.no_grad(), _autocast(device, bf16):
-        tokens = backbone.encode(images)
-    pred = backbone.decode_depth([t.float() for t in tokens.patch_taps()], grid=tokens.grid)
+    with torch.no_grad():
+        with _autocast(device, bf16):
+            tokens = backbone.encode(images)
+        pred = backbone.decode_depth([t.float() for t in tokens.patch_taps()], grid=tokens.grid)
     depth = pred.depth.float().cpu()[0]  # [S_src + S_tgt, H, W]
     num_src = src_images.shape[0]
     median = source_depth_scale(depth[None, :num_src], depth[None, :num_src] > 0)[0]
@@ -201,9 +202,10 @@ class ReprojectionMethod:
         del seed
         src, tgt = sample.sources, sample.targets
         device = next(self.backbone.parameters()).device
-        with torch.no_grad(), _autocast(device, self.bf16):
-            tokens = self.backbone.encode(src.images[None].to(device))
-        pred = self.backbone.decode_depth([t.float() for t in tokens.patch_taps()], grid=tokens.grid)
+        with torch.no_grad():
+            with _autocast(device, self.bf16):
+                tokens = self.backbone.encode(src.images[None].to(device))
+            pred = self.backbone.decode_depth([t.float() for t in tokens.patch_taps()], grid=tokens.grid)
         depth = pred.depth.float().cpu()[0]  # [S_src, H, W]
         depth = depth * (scale / source_depth_scale(depth[None], depth[None] > 0)[0])
         out = reproject_to_targets(

@@ -83,7 +83,9 @@ class EvalConfig:
         seed: noise seed; sample ``i`` of the run uses ``seed + i`` for every method.
         save_predictions: records written per bucket for the figures.
         alignment: the per-view depth alignment (DECISIONS §13).
-        pointcloud: the point-cloud protocol (DECISIONS §14).
+        pointcloud: the point-cloud protocol (DECISIONS §14); the runner queries at most
+            20 000 points per direction (``max_query_points``) to keep a sample's scoring
+            well under a second.
     """
 
     protocol: str = "1to1"
@@ -96,7 +98,7 @@ class EvalConfig:
     seed: int = 0
     save_predictions: int = 4
     alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
-    pointcloud: PointCloudConfig = field(default_factory=PointCloudConfig)
+    pointcloud: PointCloudConfig = field(default_factory=lambda: PointCloudConfig(max_query_points=20_000))
 
     def __post_init__(self) -> None:
         if self.protocol not in _PROTOCOLS:

@@ -66,6 +66,22 @@ def test_accuracy_completion_hand_computed():
     out = accuracy_completion(pred, gt)
     assert out == pytest.approx({ACC_MEAN: 2.0, ACC_MEDIAN: 1.0, COMP_MEAN: 1.5, COMP_MEDIAN: 1.5})
     assert accuracy_completion(torch.from_numpy(pred), gt) == out
+    assert accuracy_completion(pred, gt, max_query_points=3) == out  # no fewer points than asked: all
+
+
+def test_accuracy_completion_query_subset():
+    """Subsampled queries still search all of the other set, and estimate the full means."""
+    rng = np.random.default_rng(0)
+    gt = rng.uniform(size=(4000, 3))
+    pred = gt + rng.normal(scale=0.05, size=gt.shape)
+    full = accuracy_completion(pred, gt)
+    sub = accuracy_completion(pred, gt, max_query_points=1000, seed=3)
+    assert sub != full and sub == accuracy_completion(pred, gt, max_query_points=1000, seed=3)
+    for key in (ACC_MEAN, COMP_MEAN):
+        assert sub[key] == pytest.approx(full[key], rel=0.05)
+    # One far-off predicted point among identical ones: a query set of just it gives its distance.
+    one = accuracy_completion(np.array([[10.0, 0, 0]]), np.zeros((5, 3)), max_query_points=1)
+    assert one[ACC_MEAN] == 10.0 and one[COMP_MEAN] == 10.0
 
 
 def test_evaluate_pointcloud_hand_computed():

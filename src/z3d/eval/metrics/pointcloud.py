@@ -84,6 +84,8 @@ class PointCloudConfig:
         alignment_scope: One ``(s, t)`` per target view, or one for all views of the scene.
         icp_threshold: ICP correspondence distance in scene units; ``None`` skips ICP.
         icp_max_iterations: ICP iteration cap (Open3D's default is 30).
+        max_query_points: subsample each direction's query points to this many
+            (:func:`accuracy_completion`); None queries all.
     """
 
     protocol: PointCloudProtocol = "aligned"
@@ -91,6 +93,7 @@ class PointCloudConfig:
     alignment_scope: AlignmentScope = "per_view"
     icp_threshold: float | None = None
     icp_max_iterations: int = 30
+    max_query_points: int | None = None
 
 
 def spann3r_config(units: Literal["m", "mm"] = "m") -> PointCloudConfig:
@@ -132,12 +135,27 @@ def _as_points(points: ArrayLike, *, field: str) -> np.ndarray:
     return arr
 
 
-def accuracy_completion(points_pred: ArrayLike, points_gt: ArrayLike) -> dict[str, float]:
+def _query_subset(points: np.ndarray, max_points: int | None, seed: int) -> np.ndarray:
+    """At most ``max_points`` of ``points`` drawn without replacement (all when None or fewer)."""
+    if max_points is None or len(points) <= max_points:
+        return points
+    keep = np.random.default_rng(seed).choice(len(points), size=max_points, replace=False)
+    return points[np.sort(keep)]
+
+
+def accuracy_completion(
+    points_pred: ArrayLike, points_gt: ArrayLike, *, max_query_points: int | None = None, seed: int = 0
+) -> dict[str, float]:
     """Accuracy (pred → nearest GT) and Completion (GT → nearest pred), mean and median.
 
     Args:
         points_pred: Predicted points (any frame shared with the GT).
         points_gt: GT points.
+        max_query_points: when set, each direction queries at most this many points, drawn
+            uniformly at random (``seed``) from the query set; the nearest neighbours are
+            still searched among *all* points of the other set, so both statistics stay
+            unbiased estimates (nearest-neighbour queries off the surface are what is slow).
+        seed: seed of that draw.
 
     Returns:
         ``{ACC_MEAN, ACC_MEDIAN, COMP_MEAN, COMP_MEDIAN}`` as floats, in the points' units.
@@ -150,8 +168,8 @@ def accuracy_completion(points_pred: ArrayLike, points_gt: ArrayLike) -> dict[st
     """
     pred = _as_points(points_pred, field="points_pred")
     gt = _as_points(points_gt, field="points_gt")
-    acc, _ = cKDTree(gt).query(pred)  # [N]
-    comp, _ = cKDTree(pred).query(gt)  # [M]
+    acc, _ = cKDTree(gt).query(_query_subset(pred, max_query_points, seed))  # [N']
+    comp, _ = cKDTree(pred).query(_query_subset(gt, max_query_points, seed + 1))  # [M']
     return {
         ACC_MEAN: float(np.mean(acc)),
         ACC_MEDIAN: float(np.median(acc)),
@@ -377,7 +395,7 @@ def evaluate_pointcloud(
         )
         points_pred = _apply(icp.target_from_source, points_pred)
         metrics[ICP_FITNESS] = icp.fitness
-    return {**accuracy_completion(points_pred, points_gt), **metrics}
+    return {**accuracy_completion(points_pred, points_gt, max_query_points=config.max_query_points), **metrics}
 
 
 def average_over_scenes(per_scene: Sequence[Mapping[str, float]]) -> dict[str, float]:
