@@ -395,7 +395,10 @@ def evaluate_pointcloud(
         )
         points_pred = _apply(icp.target_from_source, points_pred)
         metrics[ICP_FITNESS] = icp.fitness
-    return {**accuracy_completion(points_pred, points_gt, max_query_points=config.max_query_points), **metrics}
+    return {
+        **accuracy_completion(points_pred, points_gt, max_query_points=config.max_query_points),
+        **metrics,
+    }
 
 
 def average_over_scenes(per_scene: Sequence[Mapping[str, float]]) -> dict[str, float]:
