@@ -41,6 +41,10 @@ def test_cli_eval_and_demo(eval_bundle, eval_world, tmp_path):
     assert "Reprojection" in (tmp_path / "ev" / "table.md").read_text()
     rows = [json.loads(line) for line in (tmp_path / "ev" / "samples.jsonl").read_text().splitlines()]
     assert {r["method"] for r in rows} == {"Z3D", "Reprojection"} and len(rows) == 4
+    report = runner.invoke(app, ["eval", "report", str(tmp_path / "ev"), "--group", "high", "--metrics",
+                                 "abs_rel,hole_fraction", "--out", str(tmp_path / "r.md")])  # fmt: skip
+    assert report.exit_code == 0, report.output
+    assert "ev holes" in (tmp_path / "r.md").read_text() and (tmp_path / "r.tex").is_file()
     # Missing options and unknown methods are named.
     result = runner.invoke(app, ["eval", "--data", str(eval_world)])
     assert result.exit_code != 0 and "--checkpoint" in result.output

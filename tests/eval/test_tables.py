@@ -66,3 +66,18 @@ def test_latex(rows):
 def test_summarize_writes_files(rows, tmp_path):
     summarize(rows, tmp_path, title="x")
     assert {p.name for p in tmp_path.iterdir()} == {"summary.json", "table.md", "table.tex"}
+
+
+def test_combine_runs_and_unranked_diagnostics(rows):
+    from z3d.eval.metrics.names import HOLE_FRACTION
+    from z3d.eval.tables import combine_runs
+
+    for r in rows:
+        r[HOLE_FRACTION] = 0.5 if r["method"] == "Reprojection" else 0.0
+    means = mean_table(rows)
+    table = combine_runs([("run a", means), ("run b", means)], group="low")
+    assert list(table) == ["run a", "run b"] and table["run a"]["Z3D"][ABS_REL] == pytest.approx(0.4)
+    text = format_markdown(table, metrics=(HOLE_FRACTION,))
+    assert "**" not in text and "<u>" not in text  # a diagnostic is never ranked
+    with pytest.raises(ValueError, match="'<split>/mid'"):
+        combine_runs([("run a", means)], group="mid")

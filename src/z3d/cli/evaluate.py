@@ -127,3 +127,46 @@ def run(
     table = summarize(rows, out, title=title)
     console.print(format_markdown(table, title=title), markup=False, soft_wrap=True)
     console.print(f"wrote {out / 'samples.jsonl'}, {out / 'table.md'}, {out / 'table.tex'}")
+
+
+@app.command("report")
+def report(
+    runs: list[Path] = typer.Argument(..., help="output directories of `z3d eval` runs"),
+    group: str = typer.Option("all", "--group", help="bucket of each run: all | high | low"),
+    metrics: str = typer.Option(
+        "acc_mean,comp_mean,abs_rel,delta1",
+        "--metrics",
+        help="comma list of metric names (z3d.eval.metrics.names)",
+    ),
+    title: str | None = typer.Option(None, "--title", help="table title"),
+    out: Path | None = typer.Option(None, "--out", help="also write the Markdown here (.tex beside it)"),
+) -> None:
+    """Combine several runs' means into one table (column groups = runs), Markdown + LaTeX."""
+    import json
+
+    from z3d.eval.metrics.names import METRIC_INFO
+    from z3d.eval.tables import combine_runs, format_latex, format_markdown
+    from z3d.utils.io import atomic_path
+
+    names = _split_list(metrics, "--metrics")
+    unknown = [m for m in names if m not in METRIC_INFO]
+    if unknown:
+        raise typer.BadParameter(f"--metrics: unknown {unknown} (known: {sorted(METRIC_INFO)})")
+    loaded = []
+    for run in runs:
+        path = run / "summary.json"
+        if not path.is_file():
+            raise typer.BadParameter(f"{path}: missing (run `z3d eval ... --out {run}` first)")
+        summary = json.loads(path.read_text())
+        loaded.append((run.name, summary["means"]))
+    try:
+        table = combine_runs(loaded, group=group)
+    except ValueError as err:
+        raise typer.BadParameter(str(err)) from None
+    text = format_markdown(table, metrics=names, title=title)
+    typer.echo(text)
+    if out is not None:
+        with atomic_path(out) as tmp:
+            tmp.write_text(text)
+        with atomic_path(out.with_suffix(".tex")) as tmp:
+            tmp.write_text(format_latex(table, metrics=names, caption=title))

@@ -40,7 +40,7 @@ from z3d.eval.methods import EvalMethod, MethodOutput, joint_3dfm_depth
 from z3d.eval.metrics.alignment import AlignmentConfig, align_with_config
 from z3d.eval.metrics.depth import depth_metrics
 from z3d.eval.metrics.gradients import compare_depth_gradients
-from z3d.eval.metrics.names import NUM_VALID
+from z3d.eval.metrics.names import HOLE_FRACTION, NUM_VALID
 from z3d.eval.metrics.pointcloud import PointCloudConfig, evaluate_pointcloud
 from z3d.eval.records import PredictionRecord, save_record
 from z3d.model import source_depth_scale
@@ -63,7 +63,6 @@ __all__ = [
 GroundTruth = Literal["true", "3dfm"]
 SAMPLES_NAME = "samples.jsonl"
 PREDICTIONS_DIR = "predictions"
-HOLE_FRACTION = "hole_fraction"
 _PROTOCOLS = {"1to1": (1, 1), "2to4": (2, 4)}
 
 

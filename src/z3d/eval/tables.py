@@ -22,7 +22,7 @@ from z3d.eval.methods import METHOD_NAMES, ORACLE
 from z3d.eval.metrics.names import ABS_REL, ACC_MEAN, COMP_MEAN, DELTA1, METRIC_INFO
 from z3d.utils.io import atomic_path, write_json_atomic
 
-__all__ = ["TABLE_METRICS", "format_latex", "format_markdown", "mean_table", "summarize"]
+__all__ = ["TABLE_METRICS", "combine_runs", "format_latex", "format_markdown", "mean_table", "summarize"]
 
 TABLE_METRICS = (ACC_MEAN, COMP_MEAN, ABS_REL, DELTA1)
 _SKIP = {"sample_id", "method", "dataset", "split", "bucket", "scene", "protocol", "gt",
@@ -77,7 +77,7 @@ def _cells(table: dict, metrics: Sequence[str], bold, underline, italic) -> tupl
         for metric in metrics:
             info = METRIC_INFO[metric]
             values = {m: table[group][m].get(metric, math.nan) for m in table[group] if m != ORACLE}
-            ranks = _ranks(values, bool(info.higher_is_better))
+            ranks = {} if info.higher_is_better is None else _ranks(values, info.higher_is_better)
             for row, method in zip(body, methods):
                 value = table[group].get(method, {}).get(metric, math.nan)
                 text = "–" if not math.isfinite(value) else f"{value:.3f}"
@@ -140,4 +140,25 @@ def summarize(rows: Sequence[dict[str, Any]], out: str | Path, *, title: str) ->
         tmp.write_text(format_markdown(table, title=title))
     with atomic_path(out / "table.tex") as tmp:
         tmp.write_text(format_latex(table, caption=title))
+    return table
+
+
+def combine_runs(
+    runs: Sequence[tuple[str, dict[str, dict[str, dict[str, float]]]]], *, group: str = "all"
+) -> dict[str, dict[str, dict[str, float]]]:
+    """One table from several runs' means: column group ``label`` = that run's ``<split>/<group>``.
+
+    Args:
+        runs: ``(label, means)`` pairs, ``means`` as in ``summary.json`` (:func:`mean_table`).
+        group: which bucket of each run (``all``, ``high``, ``low``).
+
+    Raises:
+        ValueError: a run without that group.
+    """
+    table = {}
+    for label, means in runs:
+        matches = [g for g in means if g.endswith(f"/{group}")]
+        if len(matches) != 1:
+            raise ValueError(f"run {label!r}: expected one '<split>/{group}' group, found {sorted(means)}")
+        table[label] = means[matches[0]]
     return table

@@ -26,6 +26,7 @@ __all__ = [
     "GRAD_P99",
     "GRAD_SPIKE_EXCESS",
     "GRAD_WASSERSTEIN",
+    "HOLE_FRACTION",
     "ICP_FITNESS",
     "METRIC_INFO",
     "MetricInfo",
@@ -58,6 +59,9 @@ GRAD_P99 = "grad_p99"
 GRAD_MEAN_DIFF = "grad_mean_diff"
 GRAD_WASSERSTEIN = "grad_wasserstein"
 GRAD_SPIKE_EXCESS = "grad_spike_excess"
+
+# Reprojection diagnostics.
+HOLE_FRACTION = "hole_fraction"  # valid target pixels no source observed (filled, not seen)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -100,4 +104,5 @@ METRIC_INFO: dict[str, MetricInfo] = {
         label="W1(|∇d|) ↓", latex=r"$W_1(|\nabla d|)\downarrow$", higher_is_better=False
     ),
     GRAD_SPIKE_EXCESS: MetricInfo(label="spikes ↓", latex=r"spikes$\downarrow$", higher_is_better=False),
+    HOLE_FRACTION: MetricInfo(label="holes", latex="holes", higher_is_better=None),
 }
