@@ -42,7 +42,7 @@ def test_cli_eval_and_demo(eval_bundle, eval_world, tmp_path):
     rows = [json.loads(line) for line in (tmp_path / "ev" / "samples.jsonl").read_text().splitlines()]
     assert {r["method"] for r in rows} == {"Z3D", "Reprojection"} and len(rows) == 4
     report = runner.invoke(app, ["eval", "report", str(tmp_path / "ev"), "--group", "high", "--metrics",
-                                 "abs_rel,hole_fraction", "--out", str(tmp_path / "r.md")])  # fmt: skip
+                                 "abs_rel,hole_fraction", "--out", str(tmp_path / "r.md"), "--labels", "ev"])  # fmt: skip
     assert report.exit_code == 0, report.output
     assert "ev holes" in (tmp_path / "r.md").read_text() and (tmp_path / "r.tex").is_file()
     # Missing options and unknown methods are named.

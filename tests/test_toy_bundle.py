@@ -1,6 +1,6 @@
 """The shipped ``toy`` bundle: it loads strictly, reproduces stored outputs, and the demo runs on it.
 
-The reference outputs in ``tests/data/toy_reference.npz`` were computed from the shipped weights
+The reference outputs in ``tests/reference/toy_bundle_outputs.npz`` were computed from the shipped weights
 with this file's ``_outputs`` (fp32, no autocast, fixed seeds). After retraining, regenerate them
 with ``Z3D_WRITE_REFERENCE=1 python3 -m pytest tests/test_toy_bundle.py -k reference``.
 """
@@ -21,9 +21,9 @@ from z3d.data.dataset import SceneDataset
 from z3d.demo import DemoConfig, demo_scenes_root, run_demo
 from z3d.eval.methods import DepthDiffusionMethod, LVSMMethod, ReprojectionMethod, Z3DMethod
 from z3d.pipeline import Z3DPipeline
-from z3d.zoo import MODEL_KEYS, resolve_bundle
+from z3d.zoo import resolve_bundle
 
-REFERENCE = Path(__file__).parent / "data" / "toy_reference.npz"
+REFERENCE = Path(__file__).parent / "reference" / "toy_bundle_outputs.npz"
 STEPS = 4
 
 
@@ -36,7 +36,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_bundle_is_complete_and_small(bundle):
-    assert set(bundle.models) == set(MODEL_KEYS)
+    assert set(bundle.models) == {"z3d_2to4", "dd_2to4", "lvsm"}  # the final models (docs/models.md)
     size = sum(p.stat().st_size for p in bundle.root.rglob("*.safetensors"))
     assert size <= 40e6, f"shipped weights are {size / 1e6:.1f} MB"
     scenes = sorted((demo_scenes_root(bundle.root) / "test").iterdir())
@@ -51,8 +51,8 @@ def _outputs(bundle) -> dict[str, np.ndarray]:
                           sequence_key="1to1:high")[0]  # fmt: skip
     scale = float(sample.sources.depth[0][sample.sources.valid[0]].median())
     backbone = load_pretrained(bundle.backbone_dir)
-    z3d = Z3DPipeline.from_pretrained(bundle.model_dir("z3d_1to1"), backbone=backbone, mixed_precision="no")
-    dd = load_depth_diffusion(bundle.model_dir("dd_1to1"), backbone=backbone)
+    z3d = Z3DPipeline.from_pretrained(bundle.model_dir("z3d_2to4"), backbone=backbone, mixed_precision="no")
+    dd = load_depth_diffusion(bundle.model_dir("dd_2to4"), backbone=backbone)
     lvsm = LVSMPlus3DFM(load_lvsm(bundle.model_dir("lvsm")), backbone)
     methods = {
         "z3d": Z3DMethod(z3d, num_steps=STEPS),
@@ -75,13 +75,12 @@ def test_bundled_weights_reproduce_reference_outputs(bundle):
             np.testing.assert_allclose(value, ref[key], rtol=1e-4, atol=1e-4 * float(np.abs(ref[key]).max()))
 
 
-def test_from_pretrained_names(bundle):
+def test_from_pretrained_name(bundle):
     pipe = Z3DPipeline.from_pretrained("toy")
-    stage1 = Z3DPipeline.from_pretrained("toy-stage1")
-    assert pipe.model.config.dit.width == stage1.model.config.dit.width
-    a = dict(pipe.model.denoiser.named_parameters())
-    b = dict(stage1.model.denoiser.named_parameters())
-    assert any(not torch.equal(a[k], b[k]) for k in a)  # two different stages
+    direct = Z3DPipeline.from_pretrained(bundle.model_dir("z3d_2to4"))
+    for (name, a), (_, b) in zip(pipe.model.state_dict().items(), direct.model.state_dict().items()):
+        assert torch.equal(a, b), name
+    assert all(p.dtype == torch.float32 for p in pipe.model.parameters())  # fp16 on disk, fp32 loaded
 
 
 def test_demo_smoke_on_one_scene(bundle, tmp_path):

@@ -41,7 +41,7 @@ class DemoConfig:
     bundle: str = "toy"
     scenes: str | None = None
     protocols: tuple[str, ...] = ("1to1", "2to4")
-    max_per_scene: int = 2
+    max_per_scene: int = 1
     max_scenes_records: int = 2
     num_steps: int = 50
     num_samples: int = 4
@@ -123,9 +123,3 @@ def run_demo(
         files += [run_dir / "samples.jsonl", run_dir / "table.md", run_dir / "table.tex"]
         files += _figures(run_dir / "figures", run_dir / "predictions")
     return DemoResult(tables=tables, files=files)
-
-
-def default_eval_config() -> EvalConfig:
-    """The runner settings of the demo (for reference in docs and tests)."""
-    cfg = DemoConfig()
-    return EvalConfig(protocol="1to1", split="test", max_per_scene=cfg.max_per_scene, seed=cfg.seed)

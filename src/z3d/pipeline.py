@@ -331,7 +331,7 @@ class Z3DPipeline:
         Args:
             directory: a directory written by :meth:`save_pretrained`, a member of a model
                 bundle (:mod:`z3d.zoo`, sharing the bundle's backbone), or the name of a
-                bundled model: ``"toy"`` (the embedded default, stage 2) or ``"toy-stage1"``.
+                bundled model: ``"toy"`` (the embedded default's Z3D, stage 2).
             device: where the model goes.
             mixed_precision: see :class:`Z3DPipeline`.
             backbone: an already loaded copy of the pipeline's 3DFM to share (its config

@@ -8,10 +8,11 @@ A bundle stores the frozen backbone once and every model beside it::
     dd_1to1/ dd_2to4/    Depth Diffusion models (stage 1, stage 2)
     lvsm/                the LVSM view synthesiser
 
-Models a bundle lacks are simply absent from ``models``. The package ships one bundle, the
-embedded default ``toy`` (``z3d/assets/toy``): ``Z3DPipeline.from_pretrained("toy")`` loads
-its stage-2 Z3D, ``"toy-stage1"`` its stage-1 Z3D. :func:`write_bundle` makes a bundle from
-training runs, optionally casting the weights to float16.
+Models a bundle lacks are simply absent from ``models``; a protocol whose stage is missing
+uses the other stage's model (:mod:`z3d.eval.loading`). The package ships one bundle, the
+embedded default ``toy`` (``z3d/assets/toy``): the final (stage-2) Z3D and DD, LVSM and the
+3DFM, which ``Z3DPipeline.from_pretrained("toy")`` loads. :func:`write_bundle` makes a bundle
+from training runs, optionally casting the weights to float16.
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ BUNDLE_FORMAT = "z3d-bundle"
 BACKBONE_DIR = "backbone"
 MODEL_KEYS = ("z3d_1to1", "z3d_2to4", "dd_1to1", "dd_2to4", "lvsm")
 # name -> (bundle, model key)
-NAMED_PIPELINES = {"toy": ("toy", "z3d_2to4"), "toy-stage1": ("toy", "z3d_1to1")}
+NAMED_PIPELINES = {"toy": ("toy", "z3d_2to4")}
 NAMED_BUNDLES = ("toy",)
 
 

@@ -14,7 +14,7 @@ def demo(
         None, "--scenes", help="mined dataset root (default: the bundled scenes)"
     ),
     max_per_scene: int = typer.Option(
-        2, "--max-per-scene", min=1, help="sequences per scene and overlap bucket"
+        1, "--max-per-scene", min=1, help="sequences per scene and overlap bucket"
     ),
     num_steps: int = typer.Option(50, "--num-steps", min=1, help="Euler steps of Z3D and DD"),
     samples: int = typer.Option(4, "--samples", min=1, help="Z3D samples per target (uncertainty map)"),

@@ -138,6 +138,7 @@ def report(
         "--metrics",
         help="comma list of metric names (z3d.eval.metrics.names)",
     ),
+    labels: str | None = typer.Option(None, "--labels", help="comma list: a column-group label per run"),
     title: str | None = typer.Option(None, "--title", help="table title"),
     out: Path | None = typer.Option(None, "--out", help="also write the Markdown here (.tex beside it)"),
 ) -> None:
@@ -152,13 +153,16 @@ def report(
     unknown = [m for m in names if m not in METRIC_INFO]
     if unknown:
         raise typer.BadParameter(f"--metrics: unknown {unknown} (known: {sorted(METRIC_INFO)})")
+    names_of_runs = [r.name for r in runs] if labels is None else list(_split_list(labels, "--labels"))
+    if len(names_of_runs) != len(runs):
+        raise typer.BadParameter(f"--labels: {len(names_of_runs)} labels for {len(runs)} runs")
     loaded = []
-    for run in runs:
+    for run, label in zip(runs, names_of_runs):
         path = run / "summary.json"
         if not path.is_file():
             raise typer.BadParameter(f"{path}: missing (run `z3d eval ... --out {run}` first)")
         summary = json.loads(path.read_text())
-        loaded.append((run.name, summary["means"]))
+        loaded.append((label, summary["means"]))
     try:
         table = combine_runs(loaded, group=group)
     except ValueError as err:
