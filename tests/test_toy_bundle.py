@@ -86,7 +86,7 @@ def test_from_pretrained_name(bundle):
 def test_demo_smoke_on_one_scene(bundle, tmp_path):
     """The demo on one bundled scene with the shipped weights (few steps; the real run uses 50)."""
     scenes = tmp_path / "one"
-    src = sorted((demo_scenes_root(bundle.root) / "test").iterdir())[0]
+    src = sorted((demo_scenes_root(bundle.root) / "test").iterdir())[0]  # it has no 2to4:low: skipped
     (scenes / "test").mkdir(parents=True)
     (scenes / "test" / src.name).symlink_to(src)
     config = DemoConfig(scenes=str(scenes), max_per_scene=1, max_scenes_records=1, num_steps=3, num_samples=2)

@@ -122,3 +122,15 @@ def test_bad_inputs_are_named(eval_bundle, tmp_path):
     path.write_text('{"a": 1}\nnot json\n{"b": 2}\n')
     with pytest.raises(ValueError, match="line 2"):
         read_results(path)
+
+
+def test_missing_buckets_are_skipped_and_no_sequences_is_an_error(eval_world, methods_1to1, tmp_path):
+    methods, backbone = methods_1to1
+    rows = evaluate(
+        methods[:1], eval_world, tmp_path, config=_config(buckets=("high", "nowhere")), backbone=backbone
+    )
+    assert {r["bucket"] for r in rows} == {"high"} and len(rows) == 2
+    with pytest.raises(ValueError, match="no mined 1to1 sequences"):
+        evaluate(
+            methods[:1], eval_world, tmp_path / "x", config=_config(buckets=("nowhere",)), backbone=backbone
+        )

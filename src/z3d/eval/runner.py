@@ -119,15 +119,22 @@ def sample_id(meta: dict[str, Any]) -> str:
     return f"{meta['split']}_{meta['scene']}_{meta['bucket']}_s{src}_t{tgt}"
 
 
-def _bucket_dataset(root: str | Path, config: EvalConfig, bucket: str) -> SceneDataset:
+def _bucket_dataset(root: str | Path, config: EvalConfig, bucket: str) -> SceneDataset | None:
+    """The bucket's sequences, or None (with a warning) when no scene of the split has any."""
+    from z3d.data.scene import list_scenes, read_scene_header
+
     k, m = _PROTOCOLS[config.protocol]
-    try:
-        return SceneDataset(
-            root, config.split, num_sources=k, num_targets=m,
-            sequence_key=f"{config.protocol}:{bucket}", resolution=config.resolution, load_ldi=False,
-        )  # fmt: skip
-    except ValueError as err:
-        raise ValueError(f"{Path(root) / config.split}: {err} (run `z3d data mine` first?)") from err
+    key = f"{config.protocol}:{bucket}"
+    scene_dirs = list_scenes(Path(root), config.split)
+    if not scene_dirs:
+        raise ValueError(f"{Path(root) / config.split}: no scenes")
+    if not any((read_scene_header(d).sequences or {}).get(key) for d in scene_dirs):
+        log.warning("%s: no scene has mined %s sequences; bucket skipped", Path(root) / config.split, key)
+        return None
+    return SceneDataset(
+        root, config.split, num_sources=k, num_targets=m,
+        sequence_key=key, resolution=config.resolution, load_ldi=False,
+    )  # fmt: skip
 
 
 def _selected(dataset: SceneDataset, config: EvalConfig) -> list[int]:
@@ -145,13 +152,14 @@ def iter_samples(root: str | Path, config: EvalConfig) -> Iterator[tuple[str, Z3
     """``(bucket, sample)`` of every evaluated sequence, in a fixed order."""
     for bucket in config.buckets:
         dataset = _bucket_dataset(root, config, bucket)
-        for index in _selected(dataset, config):
+        for index in [] if dataset is None else _selected(dataset, config):
             yield bucket, dataset[index]
 
 
 def count_samples(root: str | Path, config: EvalConfig) -> int:
     """How many samples :func:`iter_samples` yields."""
-    return sum(len(_selected(_bucket_dataset(root, config, b), config)) for b in config.buckets)
+    datasets = [_bucket_dataset(root, config, b) for b in config.buckets]
+    return sum(len(_selected(d, config)) for d in datasets if d is not None)
 
 
 # -- scoring ---------------------------------------------------------------------------------
@@ -306,6 +314,11 @@ def evaluate(
     _rewrite(path, rows)  # drops a torn last line before appending
     done = {(r["sample_id"], r["method"]) for r in rows}
     total = count_samples(root, config)
+    if total == 0:
+        raise ValueError(
+            f"{Path(root) / config.split}: no mined {config.protocol} sequences in buckets {config.buckets} "
+            f"(run `z3d data mine --root {root}`)"
+        )
     saved: dict[str, int] = {}
     with open(path, "a") as handle:
         for i, (bucket, sample) in enumerate(iter_samples(root, config)):

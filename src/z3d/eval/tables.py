@@ -94,10 +94,10 @@ def _cells(table: dict, metrics: Sequence[str], bold, underline, italic) -> tupl
 def format_markdown(table: dict, *, metrics: Sequence[str] = TABLE_METRICS, title: str | None = None) -> str:
     """The table as Markdown: a header row of ``group metric`` labels."""
     groups, body = _cells(table, metrics, lambda t: f"**{t}**", lambda t: f"<u>{t}</u>", lambda t: f"*{t}*")
-    header = ["method"] + [f"{g} {METRIC_INFO[m].label}" for g in groups for m in metrics]
+    header = ["method"] + [f"{g} {METRIC_INFO[m].label}".replace("|", r"\|") for g in groups for m in metrics]
     lines = [f"### {title}", ""] if title else []
     lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(r) + " |" for r in body]
+    lines += ["| " + " | ".join(c.replace("|", r"\|") for c in r) + " |" for r in body]
     counts = ", ".join(f"{g}: {max(v['num_samples'] for v in table[g].values())} samples" for g in groups)
     lines += ["", f"Bold: best, underlined: second (the oracle is not ranked). {counts}.", ""]
     return "\n".join(lines)
