@@ -43,6 +43,8 @@ def test_bundle_is_complete_and_small(bundle):
     assert 3 <= len(scenes) <= 5 and (demo_scenes_root(bundle.root) / "ATTRIBUTION.md").is_file()
     text = (demo_scenes_root(bundle.root) / "ATTRIBUTION.md").read_text()
     assert "Public domain" in text and "Attribution 3.0" not in text  # CC0 furniture only
+    # The weights were trained on rooms with CC-BY models: their creators travel with them.
+    assert "Attribution 3.0" in (bundle.root / "TRAINING_DATA_ATTRIBUTION.md").read_text()
 
 
 def _outputs(bundle) -> dict[str, np.ndarray]:
