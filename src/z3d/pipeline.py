@@ -45,7 +45,7 @@ from z3d.geometry.cameras import (
 )
 from z3d.model import Z3DConfig, Z3DModel, relative_pose12
 from z3d.utils.config import config_from_dict, config_to_dict
-from z3d.utils.io import atomic_dir
+from z3d.utils.io import atomic_dir, read_json_object
 from z3d.utils.runtime import bf16_supported
 
 ScaleSource = Literal["metric_scale", "source_depth", "source_poses", "3dfm"]
@@ -209,11 +209,8 @@ def read_pipeline_config(
         if not needed.is_file():
             raise FileNotFoundError(f"{needed}: missing (not a saved Z3D pipeline directory?)")
     path = directory / CONFIG_NAME
-    try:
-        payload = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: not valid JSON ({err})") from err
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+    payload = read_json_object(path)
+    if payload.get("format") != FORMAT:
         raise ValueError(f"{path}: field 'format' must be {FORMAT!r}")
     for key in ("z3d", "preprocess"):
         if key not in payload:

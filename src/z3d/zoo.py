@@ -26,7 +26,7 @@ from typing import Any
 
 import torch
 
-from z3d.utils.io import atomic_dir
+from z3d.utils.io import atomic_dir, read_json_object
 
 __all__ = [
     "BUNDLE_NAME",
@@ -79,11 +79,8 @@ def read_bundle(root: str | Path) -> ModelBundle:
     path = root / BUNDLE_NAME
     if not path.is_file():
         raise FileNotFoundError(f"{path}: not a model bundle (no {BUNDLE_NAME})")
-    try:
-        payload = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: not valid JSON ({err})") from err
-    if not isinstance(payload, dict) or payload.get("format") != BUNDLE_FORMAT:
+    payload = read_json_object(path)
+    if payload.get("format") != BUNDLE_FORMAT:
         raise ValueError(f"{path}: field 'format' must be {BUNDLE_FORMAT!r}")
     models = payload.get("models")
     if not isinstance(models, dict):

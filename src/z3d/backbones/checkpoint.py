@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from z3d.utils.config import config_from_dict, config_to_dict
-from z3d.utils.io import atomic_dir
+from z3d.utils.io import atomic_dir, read_json_object
 
 log = logging.getLogger(__name__)
 
@@ -173,12 +173,7 @@ def read_backbone_config(directory: str | Path):
     from z3d.backbones.registry import get_spec
 
     path = Path(directory) / CONFIG_NAME
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: config file not found")
-    try:
-        payload = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise CheckpointError(f"{path}: not valid JSON ({err})") from err
+    payload = read_json_object(path, error=CheckpointError)
     for key in ("arch", "config"):
         if key not in payload:
             raise CheckpointError(f"{path}: missing field {key!r}")

@@ -49,7 +49,7 @@ from z3d.diffusion.schedules import (
 )
 from z3d.model import relative_pose12, source_depth_scale
 from z3d.utils.config import config_from_dict, config_to_dict
-from z3d.utils.io import atomic_dir
+from z3d.utils.io import atomic_dir, read_json_object
 from z3d.utils.shapes import check_shapes
 
 ConfigT = TypeVar("ConfigT")
@@ -458,12 +458,7 @@ def read_model_dir(
 
     directory = Path(directory)
     path = directory / CONFIG_NAME
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: config file not found")
-    try:
-        payload = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: not valid JSON ({err})") from err
+    payload = read_json_object(path)
     if payload.get("arch") != arch or "config" not in payload:
         raise ValueError(
             f"{path}: field 'arch' is {payload.get('arch')!r}, expected {arch!r} (with a 'config')"

@@ -56,3 +56,22 @@ def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
     """Write ``obj`` as indented JSON to ``path`` atomically."""
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+def read_json_object(path: str | os.PathLike, *, error: type[Exception] = ValueError) -> dict[str, Any]:
+    """Read a JSON object from ``path``; errors name the file.
+
+    Raises:
+        FileNotFoundError: ``path`` is not a file.
+        error: the file is not valid JSON or not a JSON object (default ``ValueError``).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: file not found")
+    try:
+        payload = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise error(f"{path}: not valid JSON ({err})") from err
+    if not isinstance(payload, dict):
+        raise error(f"{path}: expected a JSON object, got {type(payload).__name__}")
+    return payload
