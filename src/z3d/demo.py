@@ -103,13 +103,14 @@ def run_demo(
     out = Path(out)
     bundle = resolve_bundle(config.bundle)
     scenes = Path(config.scenes) if config.scenes is not None else demo_scenes_root(bundle.root)
-    tables, files = {}, []
+    tables, files, loaded = {}, [], {}
     for protocol in config.protocols:
         sources = method_sources(bundle.root, protocol=protocol)
-        methods, backbone = build_methods(sources, num_steps=config.num_steps, num_samples=1)
-        for method in methods:  # several samples for Z3D only: its uncertainty map
-            if method.name == "Z3D":
-                method.num_samples = config.num_samples  # type: ignore[attr-defined]
+        if sources not in loaded:  # protocols sharing the same models load them once
+            loaded[sources] = build_methods(
+                sources, num_steps=config.num_steps, num_samples=1, z3d_samples=config.num_samples
+            )
+        methods, backbone = loaded[sources]
         eval_config = EvalConfig(
             protocol=protocol, split="test", max_per_scene=config.max_per_scene,
             save_predictions=config.max_scenes_records, seed=config.seed,

@@ -91,7 +91,7 @@ def run(
 
     from z3d.eval.loading import build_methods, method_sources
     from z3d.eval.metrics.pointcloud import PointCloudConfig, spann3r_config
-    from z3d.eval.runner import EvalConfig, count_samples, evaluate
+    from z3d.eval.runner import DEFAULT_QUERY_POINTS, EvalConfig, evaluate
     from z3d.eval.tables import format_markdown, summarize
 
     if threads:
@@ -100,7 +100,7 @@ def run(
         if pc_protocol not in ("aligned", "spann3r"):
             raise ValueError(f"--pc-protocol: expected aligned or spann3r, got {pc_protocol!r}")
         pc = spann3r_config(units) if pc_protocol == "spann3r" else PointCloudConfig(protocol=pc_protocol)  # type: ignore[arg-type]
-        pc = replace(pc, max_query_points=20_000)
+        pc = replace(pc, max_query_points=DEFAULT_QUERY_POINTS)
         config = EvalConfig(
             protocol=protocol, split=split, buckets=_split_list(buckets, "--buckets"), gt=gt,  # type: ignore[arg-type]
             max_per_scene=max_per_scene, max_per_bucket=max_per_bucket, seed=seed, save_predictions=save_predictions, pointcloud=pc,
@@ -108,20 +108,20 @@ def run(
         sources = method_sources(checkpoint, protocol=protocol, dd=dd, lvsm=lvsm)
         names = _available_methods(sources, methods)
         built, backbone = build_methods(sources, names=names, num_steps=num_steps, num_samples=samples)
-        total = count_samples(data, config)
     except (ValueError, FileNotFoundError, KeyError) as err:
         raise typer.BadParameter(str(err)) from None
     console = Console()
-    console.print(
-        f"{len(built)} methods ({', '.join(names)}) on {total} {protocol} samples of {data}/{split}"
-    )
+    console.print(f"{len(built)} methods ({', '.join(names)}) on the {protocol} samples of {data}/{split}")
     columns = (BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn())
     with Progress("[progress.description]{task.description}", *columns, console=console) as bar:
-        task = bar.add_task(f"eval {split} {protocol}", total=total)
-        rows = evaluate(
-            built, data, out, config=config, backbone=backbone,
-            progress=lambda done, _total: bar.update(task, completed=done),
-        )  # fmt: skip
+        task = bar.add_task(f"eval {split} {protocol}", total=None)
+        try:
+            rows = evaluate(
+                built, data, out, config=config, backbone=backbone,
+                progress=lambda done, total: bar.update(task, completed=done, total=total),
+            )  # fmt: skip
+        except (ValueError, FileNotFoundError) as err:
+            raise typer.BadParameter(str(err)) from None
     rows = [r for r in rows if r["split"] == split and r["protocol"] == protocol and r["gt"] == gt]
     title = f"{split}, {protocol}, GT: {gt} ({checkpoint})"
     table = summarize(rows, out, title=title)

@@ -25,6 +25,7 @@ from typing import Any
 import typer
 
 from z3d.train.z3d_task import Z3D_PRESETS, Z3DTrainConfig
+from z3d.utils.io import read_json_object
 
 
 # -- configuration ----------------------------------------------------------------------------
@@ -78,12 +79,7 @@ def load_train_config(
         return preset_config(spec, stage=stage or 1, backbone_dir=backbone_dir)
     if not path.is_file():
         raise ValueError(f"--config: {spec!r} is neither a preset {sorted(Z3D_PRESETS)} nor a JSON file")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: not valid JSON ({err})") from err
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: expected a JSON object")
+    data = read_json_object(path)
     if "config" in data and "class" in data:  # a run's own run_config.json
         data = data["config"]
     if "preset" in data:

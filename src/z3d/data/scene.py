@@ -30,7 +30,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from z3d.utils.io import atomic_dir, atomic_path, write_json_atomic
+from z3d.utils.io import atomic_dir, atomic_path, read_json_object, write_json_atomic
 
 FORMAT_NAME = "z3d-scene"
 FORMAT_VERSION = 1
@@ -376,13 +376,7 @@ def write_scene(scene: Scene, root: Path) -> Path:
 def _load_json(path: Path) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: missing (not a scene directory?)")
-    try:
-        doc = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: not valid JSON ({err})") from None
-    if not isinstance(doc, dict):
-        raise ValueError(f"{path}: expected a JSON object")
-    return doc
+    return read_json_object(path)
 
 
 def read_scene_header(scene_dir: Path) -> SceneHeader:

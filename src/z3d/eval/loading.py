@@ -78,9 +78,13 @@ def build_methods(
     names: tuple[str, ...] = METHOD_NAMES,
     num_steps: int = 50,
     num_samples: int = 1,
+    z3d_samples: int | None = None,
     device: str = "cpu",
 ) -> tuple[list[EvalMethod], nn.Module]:
     """Load the requested methods (sharing one backbone); returns them and the backbone.
+
+    ``num_samples`` are averaged per target by Z3D and DD; ``z3d_samples`` overrides Z3D's
+    (the demo draws several for its uncertainty map and one for DD).
 
     Raises:
         ValueError: an unknown method name, or a requested method whose model is missing.
@@ -105,7 +109,8 @@ def build_methods(
     for name in names:
         if name == Z3D:
             pipeline = Z3DPipeline.from_pretrained(sources.z3d, device=device, backbone=backbone)
-            methods.append(Z3DMethod(pipeline, num_steps=num_steps, num_samples=num_samples))
+            z3d_n = num_samples if z3d_samples is None else z3d_samples
+            methods.append(Z3DMethod(pipeline, num_steps=num_steps, num_samples=z3d_n))
         elif name == DD:
             model = load_depth_diffusion(sources.dd, backbone=backbone, device=device)
             methods.append(DepthDiffusionMethod(model, num_steps=num_steps, num_samples=num_samples))

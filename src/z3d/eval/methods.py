@@ -50,6 +50,7 @@ __all__ = [
     "ReprojectionMethod",
     "Z3DMethod",
     "joint_3dfm_depth",
+    "scaled_3dfm_depth",
 ]
 
 Z3D, DD, LVSM, REPROJECTION, ORACLE = "Z3D", "DD", "LVSM+3DFM", "Reprojection", "3DFM oracle"
@@ -90,6 +91,21 @@ def _autocast(device: torch.device, enabled: bool):
     return torch.autocast(device.type, dtype=torch.bfloat16) if use else nullcontext()
 
 
+def scaled_3dfm_depth(backbone: nn.Module, images: torch.Tensor, *, scale: float, bf16: bool) -> torch.Tensor:
+    """The 3DFM's depth of one sequence of views, in the units where view 0's median depth is ``scale``.
+
+    Shapes:
+        images [S, 3, H, W] -> [S, H, W].
+    """
+    device = next(backbone.parameters()).device
+    with torch.no_grad():
+        with _autocast(device, bf16):
+            tokens = backbone.encode(images[None].to(device))
+        pred = backbone.decode_depth([t.float() for t in tokens.patch_taps()], grid=tokens.grid)
+    depth = pred.depth.float().cpu()  # [1, S, H, W]
+    return depth[0] * (scale / source_depth_scale(depth, depth > 0)[0])
+
+
 def joint_3dfm_depth(
     backbone: nn.Module, src_images: torch.Tensor, tgt_images: torch.Tensor, *, scale: float, bf16: bool
 ) -> torch.Tensor:
@@ -101,16 +117,8 @@ def joint_3dfm_depth(
     Shapes:
         src_images [S_src, 3, H, W], tgt_images [S_tgt, 3, H, W] -> [S_tgt, H, W].
     """
-    device = next(backbone.parameters()).device
-    images = torch.cat([src_images, tgt_images])[None].to(device)  # [1, S_src + S_tgt, 3, H, W]
-    with torch.no_grad():
-        with _autocast(device, bf16):
-            tokens = backbone.encode(images)
-        pred = backbone.decode_depth([t.float() for t in tokens.patch_taps()], grid=tokens.grid)
-    depth = pred.depth.float().cpu()[0]  # [S_src + S_tgt, H, W]
-    num_src = src_images.shape[0]
-    median = source_depth_scale(depth[None, :num_src], depth[None, :num_src] > 0)[0]
-    return depth[num_src:] * (scale / median)
+    images = torch.cat([src_images, tgt_images])  # [S_src + S_tgt, 3, H, W]
+    return scaled_3dfm_depth(backbone, images, scale=scale, bf16=bf16)[src_images.shape[0] :]
 
 
 class Z3DMethod:
@@ -201,13 +209,7 @@ class ReprojectionMethod:
     def predict(self, sample: Z3DSample, *, scale: float, seed: int) -> MethodOutput:
         del seed
         src, tgt = sample.sources, sample.targets
-        device = next(self.backbone.parameters()).device
-        with torch.no_grad():
-            with _autocast(device, self.bf16):
-                tokens = self.backbone.encode(src.images[None].to(device))
-            pred = self.backbone.decode_depth([t.float() for t in tokens.patch_taps()], grid=tokens.grid)
-        depth = pred.depth.float().cpu()[0]  # [S_src, H, W]
-        depth = depth * (scale / source_depth_scale(depth[None], depth[None] > 0)[0])
+        depth = scaled_3dfm_depth(self.backbone, src.images, scale=scale, bf16=self.bf16)  # [S_src, H, W]
         out = reproject_to_targets(
             depth.double(), src.K.double(), src.cam_from_world.double(), tgt.K.double(),
             tgt.cam_from_world.double(),

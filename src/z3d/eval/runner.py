@@ -49,6 +49,7 @@ from z3d.utils.io import atomic_path
 log = logging.getLogger(__name__)
 
 __all__ = [
+    "DEFAULT_QUERY_POINTS",
     "HOLE_FRACTION",
     "SAMPLES_NAME",
     "EvalConfig",
@@ -64,6 +65,7 @@ GroundTruth = Literal["true", "3dfm"]
 SAMPLES_NAME = "samples.jsonl"
 PREDICTIONS_DIR = "predictions"
 _PROTOCOLS = {"1to1": (1, 1), "2to4": (2, 4)}
+DEFAULT_QUERY_POINTS = 20_000  # point-cloud NN queries per direction (PointCloudConfig.max_query_points)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -97,7 +99,9 @@ class EvalConfig:
     seed: int = 0
     save_predictions: int = 4
     alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
-    pointcloud: PointCloudConfig = field(default_factory=lambda: PointCloudConfig(max_query_points=20_000))
+    pointcloud: PointCloudConfig = field(
+        default_factory=lambda: PointCloudConfig(max_query_points=DEFAULT_QUERY_POINTS)
+    )
 
     def __post_init__(self) -> None:
         if self.protocol not in _PROTOCOLS:
@@ -119,22 +123,31 @@ def sample_id(meta: dict[str, Any]) -> str:
     return f"{meta['split']}_{meta['scene']}_{meta['bucket']}_s{src}_t{tgt}"
 
 
-def _bucket_dataset(root: str | Path, config: EvalConfig, bucket: str) -> SceneDataset | None:
-    """The bucket's sequences, or None (with a warning) when no scene of the split has any."""
+def _plan(root: str | Path, config: EvalConfig) -> list[tuple[str, SceneDataset, list[int]]]:
+    """``(bucket, dataset, selected indices)`` per bucket some scene of the split has mined.
+
+    A bucket no scene has is skipped with a warning; the scene headers are read once here
+    (and once more by each bucket's dataset).
+    """
     from z3d.data.scene import list_scenes, read_scene_header
 
     k, m = _PROTOCOLS[config.protocol]
-    key = f"{config.protocol}:{bucket}"
     scene_dirs = list_scenes(Path(root), config.split)
     if not scene_dirs:
         raise ValueError(f"{Path(root) / config.split}: no scenes")
-    if not any((read_scene_header(d).sequences or {}).get(key) for d in scene_dirs):
-        log.warning("%s: no scene has mined %s sequences; bucket skipped", Path(root) / config.split, key)
-        return None
-    return SceneDataset(
-        root, config.split, num_sources=k, num_targets=m,
-        sequence_key=key, resolution=config.resolution, load_ldi=False,
-    )  # fmt: skip
+    mined = [read_scene_header(d).sequences or {} for d in scene_dirs]
+    plan = []
+    for bucket in config.buckets:
+        key = f"{config.protocol}:{bucket}"
+        if not any(sequences.get(key) for sequences in mined):
+            log.warning("%s: no scene has mined %s sequences; bucket skipped", Path(root) / config.split, key)
+            continue
+        dataset = SceneDataset(
+            root, config.split, num_sources=k, num_targets=m,
+            sequence_key=key, resolution=config.resolution, load_ldi=False,
+        )  # fmt: skip
+        plan.append((bucket, dataset, _selected(dataset, config)))
+    return plan
 
 
 def _selected(dataset: SceneDataset, config: EvalConfig) -> list[int]:
@@ -150,16 +163,14 @@ def _selected(dataset: SceneDataset, config: EvalConfig) -> list[int]:
 
 def iter_samples(root: str | Path, config: EvalConfig) -> Iterator[tuple[str, Z3DSample]]:
     """``(bucket, sample)`` of every evaluated sequence, in a fixed order."""
-    for bucket in config.buckets:
-        dataset = _bucket_dataset(root, config, bucket)
-        for index in [] if dataset is None else _selected(dataset, config):
+    for bucket, dataset, indices in _plan(root, config):
+        for index in indices:
             yield bucket, dataset[index]
 
 
 def count_samples(root: str | Path, config: EvalConfig) -> int:
     """How many samples :func:`iter_samples` yields."""
-    datasets = [_bucket_dataset(root, config, b) for b in config.buckets]
-    return sum(len(_selected(d, config)) for d in datasets if d is not None)
+    return sum(len(indices) for _, _, indices in _plan(root, config))
 
 
 # -- scoring ---------------------------------------------------------------------------------
@@ -313,7 +324,8 @@ def evaluate(
     rows = read_results(path)
     _rewrite(path, rows)  # drops a torn last line before appending
     done = {(r["sample_id"], r["method"]) for r in rows}
-    total = count_samples(root, config)
+    plan = _plan(root, config)
+    total = sum(len(indices) for _, _, indices in plan)
     if total == 0:
         raise ValueError(
             f"{Path(root) / config.split}: no mined {config.protocol} sequences in buckets {config.buckets} "
@@ -321,7 +333,8 @@ def evaluate(
         )
     saved: dict[str, int] = {}
     with open(path, "a") as handle:
-        for i, (bucket, sample) in enumerate(iter_samples(root, config)):
+        samples = ((bucket, dataset[index]) for bucket, dataset, indices in plan for index in indices)
+        for i, (bucket, sample) in enumerate(samples):
             sid = sample_id(sample.meta)
             todo = [m for m in methods if (sid, m.name) not in done]
             keep_record = saved.get(bucket, 0) < config.save_predictions

@@ -39,6 +39,7 @@ from z3d.probes.ldi import (
 )
 from z3d.train.loop import TrainConfig
 from z3d.train.optim import OptimConfig
+from z3d.utils.io import read_json_object
 
 LDI_ARCH = "ldi_probe"
 
@@ -182,9 +183,7 @@ def load_ldi_head(directory: str | Path) -> LDIHead:
     from z3d.utils.config import config_from_dict
 
     path = Path(directory) / "config.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: config file not found")
-    payload = json.loads(path.read_text())
+    payload = read_json_object(path)
     if payload.get("arch") != LDI_ARCH or "config" not in payload:
         raise ValueError(f"{path}: field 'arch' is {payload.get('arch')!r}, expected {LDI_ARCH!r}")
     head = LDIHead(config_from_dict(LDIHeadConfig, payload["config"], where=f"{path}:config"))

@@ -35,6 +35,8 @@ from z3d.baselines.depth_diffusion import (
 )
 from z3d.data.sample import Z3DSample, collate
 from z3d.model import relative_pose12, source_depth_scale
+from z3d.train.frozen_backbone import FrozenBackboneTask, val_scene_dataset
+from z3d.train.frozen_backbone import scene_dataset as build_scene_dataset
 from z3d.train.loop import TrainConfig
 from z3d.train.sampler import sample_generator
 from z3d.utils.runtime import bf16_supported
@@ -82,37 +84,6 @@ class BaselineDataConfig:
     resolution: tuple[int, int] | None = None
     length: int | None = None
     seed: int = 0
-
-
-def build_scene_dataset(config: BaselineDataConfig, split: str) -> Dataset:
-    """A :class:`~z3d.data.dataset.SceneDataset` of ``split`` (no LDI: baselines do not use it)."""
-    from z3d.data.dataset import SceneDataset
-
-    if not config.root:
-        raise ValueError("data.root: no dataset directory given (pass --data DIR)")
-    return SceneDataset(
-        config.root,
-        split,
-        num_sources=config.num_sources,
-        num_targets=config.num_targets,
-        sequence_key=config.sequence_key,
-        overlap_range=config.overlap_range,
-        resolution=config.resolution,
-        seed=config.seed,
-        length=config.length,
-        load_ldi=False,
-    )
-
-
-def val_scene_dataset(config: BaselineDataConfig) -> Dataset | None:
-    """The validation dataset, or None when ``val_split`` is unset, absent or unusable."""
-    if config.val_split is None or not config.root or not (Path(config.root) / config.val_split).is_dir():
-        return None
-    try:
-        return build_scene_dataset(config, config.val_split)
-    except ValueError as err:  # e.g. unmined or empty validation scenes
-        log.warning("no validation loss: %s", err)
-        return None
 
 
 def collate_positioned(items: list[tuple[Z3DSample, int]]) -> dict[str, Any]:
@@ -214,15 +185,12 @@ def _sample_key(meta: dict[str, Any]) -> tuple:
 
 
 # -- the task --------------------------------------------------------------------------------
-class DDTask:
+class DDTask(FrozenBackboneTask):
     """:class:`~z3d.train.loop.TrainTask` of the Depth Diffusion baseline.
 
     Args:
         config: the run's configuration.
-        backbone: an already built 3DFM (tests); default: loaded from ``config.backbone``.
-        calibrate: calibrate the standardiser in ``build_model`` (skip when resuming: the
-            checkpoint restores the statistics).
-        device: where calibration runs (default: the current CUDA device, else CPU).
+        backbone, calibrate, device: see :class:`~z3d.train.frozen_backbone.FrozenBackboneTask`.
     """
 
     def __init__(
@@ -235,28 +203,9 @@ class DDTask:
     ) -> None:
         if not config.data.root:
             raise ValueError("data.root: no dataset directory given (pass --data DIR)")
-        if backbone is None and not config.backbone:
-            raise ValueError("backbone: no 3DFM directory given (pass --backbone DIR)")
+        super().__init__(config.backbone, backbone=backbone, calibrate=calibrate, device=device)
         self.config = config
-        self._backbone = backbone
-        self._calibrate_enabled = calibrate
-        self._device = None if device is None else torch.device(device)
-        self._train_set: Dataset | None = None
         self._cache: dict[tuple, tuple[torch.Tensor, ...]] = {}
-
-    @property
-    def device(self) -> torch.device:
-        """Where calibration runs; resolved late, after accelerate has picked this process's GPU."""
-        if self._device is not None:
-            return self._device
-        return torch.device(f"cuda:{torch.cuda.current_device()}" if torch.cuda.is_available() else "cpu")
-
-    def load_backbone(self) -> nn.Module:
-        if self._backbone is None:
-            from z3d.backbones.checkpoint import load_backbone
-
-            self._backbone = load_backbone(self.config.backbone).eval().requires_grad_(False)
-        return self._backbone
 
     # -- TrainTask -------------------------------------------------------------------------
     def build_model(self) -> DDTrainModule:

@@ -33,6 +33,7 @@ from torch.utils.data import Dataset
 from z3d.diffusion.dit import dit_tiny, dit_vggt_1b
 from z3d.model import Z3DConfig, Z3DModel, relative_pose12
 from z3d.train.features import CachedFeatures, FeatureCache, encode_features, source0_depth_scale
+from z3d.train.frozen_backbone import FrozenBackboneTask, scene_dataset, val_scene_dataset
 from z3d.train.loop import TrainConfig, TrainResult, train
 from z3d.train.optim import OptimConfig
 from z3d.train.sampler import sample_generator
@@ -275,15 +276,12 @@ def resolve_init_dir(path: str | Path) -> Path:
 
 
 # -- the task ---------------------------------------------------------------------------------
-class Z3DTask:
+class Z3DTask(FrozenBackboneTask):
     """:class:`~z3d.train.loop.TrainTask` of Z3D.
 
     Args:
         config: the run's configuration.
-        backbone: an already built 3DFM (tests); default: loaded from ``config.backbone``.
-        calibrate: calibrate the standardiser in ``build_model`` (skip when resuming: the
-            checkpoint restores the statistics).
-        device: where calibration runs (default: the current CUDA device, else CPU).
+        backbone, calibrate, device: see :class:`~z3d.train.frozen_backbone.FrozenBackboneTask`.
     """
 
     def __init__(
@@ -296,50 +294,14 @@ class Z3DTask:
     ) -> None:
         if config.data.features is None and not config.data.root:
             raise ValueError("data.root: no dataset directory given (pass --data DIR, or data.features)")
-        if backbone is None and not config.backbone:
-            raise ValueError("backbone: no 3DFM directory given (pass --backbone DIR)")
+        super().__init__(config.backbone, backbone=backbone, calibrate=calibrate, device=device)
         self.config = config
-        self._backbone = backbone
-        self._calibrate_enabled = calibrate
-        self._device = None if device is None else torch.device(device)
-        self._train_set: Dataset | None = None
 
     # -- pieces ----------------------------------------------------------------------------
-    @property
-    def device(self) -> torch.device:
-        """Where calibration runs; resolved late, after accelerate has picked this process's GPU."""
-        if self._device is not None:
-            return self._device
-        return torch.device(f"cuda:{torch.cuda.current_device()}" if torch.cuda.is_available() else "cpu")
-
-    def load_backbone(self) -> nn.Module:
-        if self._backbone is None:
-            from z3d.backbones.checkpoint import load_backbone
-
-            self._backbone = load_backbone(self.config.backbone).eval().requires_grad_(False)
-        return self._backbone
-
     def backbone_info(self) -> dict[str, Any]:
         """What identifies the backbone (arch + config; checked against a feature cache)."""
         backbone = self.load_backbone()
         return {"arch": self.config.model.backbone_arch, "config": config_to_dict(backbone.config)}
-
-    def _scene_dataset(self, split: str) -> Dataset:
-        from z3d.data.dataset import SceneDataset
-
-        d = self.config.data
-        return SceneDataset(
-            d.root,  # type: ignore[arg-type]
-            split,
-            num_sources=d.num_sources,
-            num_targets=d.num_targets,
-            sequence_key=d.sequence_key,
-            overlap_range=d.overlap_range,
-            resolution=d.resolution,
-            seed=d.seed,
-            length=d.length,
-            load_ldi=False,
-        )
 
     def _feature_cache(self, directory: str) -> FeatureCache:
         cache, d = FeatureCache(directory), self.config.data
@@ -380,20 +342,14 @@ class Z3DTask:
     def train_dataset(self) -> Dataset:
         if self._train_set is None:
             d = self.config.data
-            self._train_set = self._feature_cache(d.features) if d.features else self._scene_dataset(d.split)
+            self._train_set = self._feature_cache(d.features) if d.features else scene_dataset(d, d.split)
         return self._train_set
 
     def val_dataset(self) -> Dataset | None:
         d = self.config.data
         if d.features:
             return self._feature_cache(d.val_features) if d.val_features else None
-        if d.val_split is None or not (Path(d.root) / d.val_split).is_dir():  # type: ignore[arg-type]
-            return None
-        try:
-            return self._scene_dataset(d.val_split)
-        except ValueError as err:  # e.g. unmined or empty validation scenes
-            log.warning("no validation loss: %s", err)
-            return None
+        return val_scene_dataset(d)
 
     def collate(self, items: list[tuple[Any, int]]) -> Z3DBatch:
         positions = tuple(int(p) for _, p in items)

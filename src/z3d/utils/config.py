@@ -9,7 +9,7 @@ import typing
 from pathlib import Path
 from typing import Any, TypeVar
 
-from z3d.utils.io import write_json_atomic
+from z3d.utils.io import read_json_object, write_json_atomic
 
 C = TypeVar("C")
 
@@ -85,13 +85,8 @@ def save_config(config: Any, path: str | Path) -> None:
 def load_config(cls: type[C], path: str | Path) -> C:
     """Read a config written by :func:`save_config` into ``cls``."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: config file not found")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: not valid JSON ({err})") from err
-    if not isinstance(data, dict) or "config" not in data:
+    data = read_json_object(path)
+    if "config" not in data:
         raise ValueError(f"{path}: expected an object with a 'config' field")
     if data.get("class") not in (None, cls.__name__):
         raise ValueError(f"{path}: field 'class' is {data.get('class')!r}, expected {cls.__name__!r}")

@@ -1,0 +1,111 @@
+"""What the training tasks on a frozen 3DFM share: the backbone, the calibration device, scene data.
+
+:class:`FrozenBackboneTask` is the base of :class:`~z3d.train.z3d_task.Z3DTask` and
+:class:`~z3d.train.dd_task.DDTask`: the 3DFM is given (tests) or loaded lazily from its
+directory, frozen; calibration runs on a device resolved late (after accelerate has picked
+this process's GPU). :func:`scene_dataset` / :func:`val_scene_dataset` build the
+:class:`~z3d.data.dataset.SceneDataset` of any data config with the usual fields (Z3D's,
+the baselines').
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Protocol
+
+import torch
+from torch import nn
+from torch.utils.data import Dataset
+
+log = logging.getLogger(__name__)
+
+__all__ = ["FrozenBackboneTask", "SceneDataFields", "scene_dataset", "val_scene_dataset"]
+
+
+class SceneDataFields(Protocol):
+    """The fields of a data config that choose scene samples (``Z3DDataConfig``, ``BaselineDataConfig``)."""
+
+    root: str | None
+    split: str
+    val_split: str | None
+    num_sources: int
+    num_targets: int
+    sequence_key: str | None
+    overlap_range: tuple[float, float] | None
+    resolution: tuple[int, int] | None
+    length: int | None
+    seed: int
+
+
+def scene_dataset(config: SceneDataFields, split: str) -> Dataset:
+    """A :class:`~z3d.data.dataset.SceneDataset` of ``split`` (no LDI: these tasks do not use it)."""
+    from z3d.data.dataset import SceneDataset
+
+    if not config.root:
+        raise ValueError("data.root: no dataset directory given (pass --data DIR)")
+    return SceneDataset(
+        config.root,
+        split,
+        num_sources=config.num_sources,
+        num_targets=config.num_targets,
+        sequence_key=config.sequence_key,
+        overlap_range=config.overlap_range,
+        resolution=config.resolution,
+        seed=config.seed,
+        length=config.length,
+        load_ldi=False,
+    )
+
+
+def val_scene_dataset(config: SceneDataFields) -> Dataset | None:
+    """The validation dataset, or None when ``val_split`` is unset, absent or unusable."""
+    if config.val_split is None or not config.root or not (Path(config.root) / config.val_split).is_dir():
+        return None
+    try:
+        return scene_dataset(config, config.val_split)
+    except ValueError as err:  # e.g. unmined or empty validation scenes
+        log.warning("no validation loss: %s", err)
+        return None
+
+
+class FrozenBackboneTask:
+    """The frozen 3DFM and calibration device of a training task.
+
+    Args:
+        backbone_dir: z3d directory of the 3DFM (``config.backbone``).
+        backbone: an already built 3DFM (tests); default: loaded from ``backbone_dir``.
+        calibrate: calibrate the standardiser in ``build_model`` (skip when resuming: the
+            checkpoint restores the statistics).
+        device: where calibration runs (default: the current CUDA device, else CPU).
+    """
+
+    def __init__(
+        self,
+        backbone_dir: str | None,
+        *,
+        backbone: nn.Module | None,
+        calibrate: bool,
+        device: torch.device | str | None,
+    ) -> None:
+        if backbone is None and not backbone_dir:
+            raise ValueError("backbone: no 3DFM directory given (pass --backbone DIR)")
+        self._backbone_dir = backbone_dir
+        self._backbone = backbone
+        self._calibrate_enabled = calibrate
+        self._device = None if device is None else torch.device(device)
+        self._train_set: Dataset | None = None
+
+    @property
+    def device(self) -> torch.device:
+        """Where calibration runs; resolved late, after accelerate has picked this process's GPU."""
+        if self._device is not None:
+            return self._device
+        return torch.device(f"cuda:{torch.cuda.current_device()}" if torch.cuda.is_available() else "cpu")
+
+    def load_backbone(self) -> nn.Module:
+        if self._backbone is None:
+            from z3d.backbones.checkpoint import load_backbone
+
+            self._backbone = load_backbone(self._backbone_dir).eval().requires_grad_(False)
+        return self._backbone
