@@ -24,10 +24,8 @@ import torch
 from torch import nn
 
 from z3d.backbones.base import FillMode, TokenBackbone, fill_taps
-from z3d.diffusion.dit import DiT, DiTConfig
-from z3d.diffusion.normalization import TokenStandardizer
-from z3d.diffusion.objective import flow_matching_loss
-from z3d.diffusion.sampling import sample_tokens
+from z3d.diffusion.dit import DiTConfig
+from z3d.diffusion.flow_model import FrozenEncoderFlowModel
 from z3d.diffusion.schedules import (
     FlowMatchingConfig,
 )
@@ -108,7 +106,7 @@ def encode_target_tokens(
     return tokens.patch_taps()[backbone.target_tap][:, num_src:].float()
 
 
-class Z3DModel(nn.Module):
+class Z3DModel(FrozenEncoderFlowModel):
     """Frozen backbone + trainable denoiser + token statistics.
 
     Args:
@@ -116,8 +114,9 @@ class Z3DModel(nn.Module):
         backbone: a frozen 3DFM implementing :class:`TokenBackbone`.
     """
 
+    config: Z3DConfig
+
     def __init__(self, config: Z3DConfig, backbone: nn.Module):
-        super().__init__()
         if not isinstance(backbone, TokenBackbone):
             raise TypeError(f"Z3DModel: {type(backbone).__name__} does not implement TokenBackbone")
         if config.dit.in_dim != backbone.token_dim or config.dit.source_dim != backbone.token_dim:
@@ -129,60 +128,7 @@ class Z3DModel(nn.Module):
             raise ValueError(
                 f"Z3DConfig.dit.num_taps {config.dit.num_taps} != backbone taps {len(backbone.tap_layers)}"
             )
-        self.config = config
-        self.backbone = backbone.eval().requires_grad_(False)
-        self.denoiser = DiT(config.dit)
-        self.standardizer = TokenStandardizer(backbone.token_dim)
-
-    def train(self, mode: bool = True) -> Z3DModel:
-        super().train(mode)
-        self.backbone.eval()  # frozen: never in training mode
-        return self
-
-    # -- training ------------------------------------------------------------------------
-    def flow_loss(
-        self,
-        sources: Sequence[torch.Tensor],
-        x0_tokens: torch.Tensor,
-        pose12: torch.Tensor,
-        *,
-        grid: tuple[int, int],
-        generators: Sequence[torch.Generator],
-    ) -> torch.Tensor:
-        """Velocity MSE of one batch (one generator per sample: noise independent of batching).
-
-        Shapes:
-            sources L x [B, S_src, P, C], x0_tokens [B, S_tgt, P, C], pose12 [B, S_tgt, 12].
-        """
-        x0 = self.standardizer.normalize(x0_tokens)
-        return flow_matching_loss(
-            self.denoiser, x0, sources, pose12, grid=grid, generators=generators, flow=self.config.flow
-        )
-
-    # -- inference -----------------------------------------------------------------------
-    @torch.no_grad()
-    def sample(
-        self,
-        sources: Sequence[torch.Tensor],
-        pose12: torch.Tensor,
-        *,
-        grid: tuple[int, int],
-        num_steps: int | None = None,
-        generator: torch.Generator | None = None,
-        use_cache: bool = True,
-    ) -> torch.Tensor:
-        """Sample de-standardised target tokens ``[B, S_tgt, P, C]`` (float32)."""
-        tokens = sample_tokens(
-            self.denoiser,
-            sources=sources,
-            pose12=pose12,
-            grid=grid,
-            config=self.config.flow,
-            generator=generator,
-            num_steps=num_steps,
-            use_cache=use_cache,
-        )
-        return self.standardizer.denormalize(tokens)
+        super().__init__(config, backbone, token_dim=backbone.token_dim)
 
     @torch.no_grad()
     def decode(

@@ -45,13 +45,11 @@ from z3d.geometry.cameras import (
 )
 from z3d.model import Z3DConfig, Z3DModel, relative_pose12
 from z3d.utils.config import config_from_dict, config_to_dict
-from z3d.utils.io import atomic_dir, read_json_object
+from z3d.utils.io import CONFIG_NAME, WEIGHTS_NAME, atomic_dir, read_json_object
 from z3d.utils.runtime import bf16_supported
 
 ScaleSource = Literal["metric_scale", "source_depth", "source_poses", "3dfm"]
 Precision = Literal["auto", "no", "bf16"]
-CONFIG_NAME = "config.json"
-WEIGHTS_NAME = "model.safetensors"
 BACKBONE_DIR = "backbone"
 FORMAT = "z3d-pipeline"
 FORMAT_VERSION = 1

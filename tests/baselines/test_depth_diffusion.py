@@ -11,7 +11,6 @@ from z3d.baselines.depth_diffusion import (
     DepthDiffusionModel,
     dd_dit_config,
     depth_to_patches,
-    flow_matching_loss,
     load_depth_diffusion,
     patches_to_depth,
     patchify,
@@ -19,6 +18,8 @@ from z3d.baselines.depth_diffusion import (
     unpatchify,
 )
 from z3d.diffusion.dit import dit_tiny
+from z3d.diffusion.flow_model import FrozenEncoderFlowModel
+from z3d.diffusion.objective import flow_matching_loss
 from z3d.diffusion.sampling import sample_flow
 from z3d.diffusion.schedules import add_noise, dimension_shift, shift_sigmas, x0_from_velocity
 from z3d.model import Z3DConfig, Z3DModel, relative_pose12
@@ -165,7 +166,9 @@ def test_loss_uses_the_dimension_shift(backbone: VGGT) -> None:
 
 
 def test_same_objective_as_z3d(backbone: VGGT) -> None:
-    """DD's flow_matching_loss is Z3D's flow_loss on the same denoiser and inputs."""
+    """DD and Z3D share one flow objective: Z3D's flow_loss is flow_matching_loss on standardised tokens."""
+    assert DepthDiffusionModel.flow_loss is Z3DModel.flow_loss is FrozenEncoderFlowModel.flow_loss
+    assert DepthDiffusionModel.sample is Z3DModel.sample
     torch.manual_seed(0)
     z3d = Z3DModel(Z3DConfig(dit=dit_tiny(backbone.token_dim, depth=1, num_heads=2)), backbone)
     with torch.no_grad():

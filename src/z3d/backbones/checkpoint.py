@@ -19,12 +19,9 @@ import torch
 from torch import nn
 
 from z3d.utils.config import config_from_dict, config_to_dict
-from z3d.utils.io import atomic_dir, read_json_object
+from z3d.utils.io import CONFIG_NAME, WEIGHTS_NAME, atomic_dir, read_json_object
 
 log = logging.getLogger(__name__)
-
-CONFIG_NAME = "config.json"
-WEIGHTS_NAME = "model.safetensors"
 
 
 class CheckpointError(ValueError):

@@ -30,7 +30,7 @@ Log-ratios are unit-free, so the same network serves metric and relative-depth d
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, TypeVar
@@ -40,16 +40,14 @@ from einops import rearrange
 from torch import nn
 
 from z3d.backbones.base import TokenBackbone
-from z3d.diffusion.dit import DiT, DiTConfig
-from z3d.diffusion.normalization import TokenStandardizer
-from z3d.diffusion.objective import flow_matching_loss
-from z3d.diffusion.sampling import sample_tokens
+from z3d.diffusion.dit import DiTConfig
+from z3d.diffusion.flow_model import FrozenEncoderFlowModel
 from z3d.diffusion.schedules import (
     FlowMatchingConfig,
 )
 from z3d.model import relative_pose12, source_depth_scale
 from z3d.utils.config import config_from_dict, config_to_dict
-from z3d.utils.io import atomic_dir, read_json_object
+from z3d.utils.io import CONFIG_NAME, WEIGHTS_NAME, atomic_dir, read_json_object
 from z3d.utils.shapes import check_shapes
 
 ConfigT = TypeVar("ConfigT")
@@ -62,7 +60,6 @@ __all__ = [
     "DepthDiffusionPrediction",
     "dd_dit_config",
     "depth_to_patches",
-    "flow_matching_loss",
     "load_depth_diffusion",
     "patches_to_depth",
     "patchify",
@@ -240,7 +237,7 @@ class DepthDiffusionPrediction:
 
 
 # -- the model -------------------------------------------------------------------------------
-class DepthDiffusionModel(nn.Module):
+class DepthDiffusionModel(FrozenEncoderFlowModel):
     """Frozen 3DFM (depth only) + Z3D's DiT over depth patches + per-channel statistics.
 
     Args:
@@ -248,8 +245,9 @@ class DepthDiffusionModel(nn.Module):
         backbone: a frozen 3DFM implementing :class:`TokenBackbone`; only its depth is used.
     """
 
+    config: DepthDiffusionConfig
+
     def __init__(self, config: DepthDiffusionConfig, backbone: nn.Module) -> None:
-        super().__init__()
         if not isinstance(backbone, TokenBackbone):
             raise TypeError(
                 f"DepthDiffusionModel: {type(backbone).__name__} does not implement TokenBackbone"
@@ -258,15 +256,7 @@ class DepthDiffusionModel(nn.Module):
             raise ValueError(
                 f"DepthDiffusionConfig.patch_size {config.patch_size} != backbone patch size {backbone.patch_size}"
             )
-        self.config = config
-        self.backbone = backbone.eval().requires_grad_(False)
-        self.denoiser = DiT(config.dit)
-        self.standardizer = TokenStandardizer(config.dit.in_dim)
-
-    def train(self, mode: bool = True) -> DepthDiffusionModel:
-        super().train(mode)
-        self.backbone.eval()  # frozen: never in training mode
-        return self
+        super().__init__(config, backbone, token_dim=config.dit.in_dim)
 
     # -- depth from the 3DFM -------------------------------------------------------------
     def condition_from_depth(self, depth: torch.Tensor, conf: torch.Tensor | None = None) -> DepthCondition:
@@ -320,51 +310,6 @@ class DepthDiffusionModel(nn.Module):
             depth[:, num_src:], median, self.config.patch_size, min_depth=self.config.min_depth
         )
 
-    # -- training ------------------------------------------------------------------------
-    def flow_loss(
-        self,
-        sources: Sequence[torch.Tensor],
-        x0_patches: torch.Tensor,
-        pose12: torch.Tensor,
-        *,
-        grid: tuple[int, int],
-        generators: Sequence[torch.Generator],
-    ) -> torch.Tensor:
-        """Velocity MSE of one batch (one generator per sample).
-
-        Shapes:
-            sources ``L x [B, S_src, P, p*p]``, x0_patches ``[B, S_tgt, P, p*p]``, pose12 ``[B, S_tgt, 12]``.
-        """
-        x0 = self.standardizer.normalize(x0_patches.float())
-        return flow_matching_loss(
-            self.denoiser, x0, sources, pose12, grid=grid, generators=generators, flow=self.config.flow
-        )
-
-    # -- inference -----------------------------------------------------------------------
-    @torch.no_grad()
-    def sample(
-        self,
-        sources: Sequence[torch.Tensor],
-        pose12: torch.Tensor,
-        *,
-        grid: tuple[int, int],
-        num_steps: int | None = None,
-        generator: torch.Generator | None = None,
-        use_cache: bool = True,
-    ) -> torch.Tensor:
-        """Sample de-standardised target log-ratio patches ``[B, S_tgt, P, p*p]`` (float32)."""
-        patches = sample_tokens(
-            self.denoiser,
-            sources=sources,
-            pose12=pose12,
-            grid=grid,
-            config=self.config.flow,
-            generator=generator,
-            num_steps=num_steps,
-            use_cache=use_cache,
-        )
-        return self.standardizer.denormalize(patches)
-
     def decode(self, patches: torch.Tensor, *, grid: tuple[int, int], scale: torch.Tensor) -> torch.Tensor:
         """Depth ``[B, S_tgt, H, W]`` in the units of ``scale`` [B] (source 0's median depth)."""
         return patches_to_depth(patches, scale, grid=grid, patch_size=self.config.patch_size)
@@ -416,8 +361,6 @@ class DepthDiffusionModel(nn.Module):
 
 
 # -- checkpoints -----------------------------------------------------------------------------
-CONFIG_NAME = "config.json"
-WEIGHTS_NAME = "model.safetensors"
 
 
 def save_model_dir(

@@ -174,3 +174,43 @@ def report(
             tmp.write_text(text)
         with atomic_path(out.with_suffix(".tex")) as tmp:
             tmp.write_text(format_latex(table, metrics=names, caption=title))
+
+
+@app.command("compare")
+def compare(
+    runs: list[Path] = typer.Argument(..., help="output directories of `z3d eval` runs"),
+    a: str = typer.Option("Z3D", "--a", help="method a"),
+    b: str = typer.Option("Reprojection", "--b", help="method b"),
+    metrics: str = typer.Option("abs_rel,delta1,acc_mean", "--metrics", help="comma list of metric names"),
+    group: str = typer.Option("all", "--group", help="bucket: all | high | low"),
+    labels: str | None = typer.Option(None, "--labels", help="comma list: a row label per run"),
+    num_bootstrap: int = typer.Option(10_000, "--bootstrap", min=1, help="bootstrap resamples"),
+    seed: int = typer.Option(0, "--seed", help="bootstrap seed"),
+    json_out: Path | None = typer.Option(None, "--json", help="also write the comparisons as JSON here"),
+) -> None:
+    """Paired comparison of two methods per run: mean difference, 95 % bootstrap CI, win rate."""
+    from z3d.eval.compare import format_comparisons, paired_comparison
+    from z3d.eval.runner import SAMPLES_NAME, read_results
+    from z3d.utils.io import write_json_atomic
+
+    names = _split_list(metrics, "--metrics")
+    run_labels = [r.name for r in runs] if labels is None else list(_split_list(labels, "--labels"))
+    if len(run_labels) != len(runs):
+        raise typer.BadParameter(f"--labels: {len(run_labels)} labels for {len(runs)} runs")
+    results = []
+    for run, label in zip(runs, run_labels):
+        path = run / SAMPLES_NAME
+        if not path.is_file():
+            raise typer.BadParameter(f"{path}: missing (run `z3d eval ... --out {run}` first)")
+        rows = read_results(path)
+        for metric in names:
+            try:
+                result = paired_comparison(
+                    rows, a=a, b=b, metric=metric, group=group, num_bootstrap=num_bootstrap, seed=seed
+                )
+            except ValueError as err:
+                raise typer.BadParameter(f"{path}: {err}") from None
+            results.append((label, result))
+    typer.echo(format_comparisons(results))
+    if json_out is not None:
+        write_json_atomic(json_out, [{"label": label, **c.to_dict()} for label, c in results])

@@ -37,7 +37,7 @@ from z3d.probes.ldi import (
     ldi_view_metrics,
     probe_views,
 )
-from z3d.train.loop import TrainConfig
+from z3d.train.loop import TrainConfig, unwrap_model
 from z3d.train.optim import OptimConfig
 from z3d.utils.io import read_json_object
 
@@ -158,7 +158,7 @@ class LDIProbeTask:
         return ldi_loss(pred, gt_ldi.to(device), config=self.config.probe)
 
     def export(self, model: nn.Module, directory: Path) -> None:
-        save_ldi_head(getattr(model, "module", model).head, directory, backbone_dir=self.config.backbone)
+        save_ldi_head(unwrap_model(model).head, directory, backbone_dir=self.config.backbone)
 
 
 def save_ldi_head(head: LDIHead, directory: str | Path, *, backbone_dir: str | None = None) -> Path:

@@ -37,8 +37,9 @@ from z3d.data.sample import Z3DSample, collate
 from z3d.model import relative_pose12, source_depth_scale
 from z3d.train.frozen_backbone import FrozenBackboneTask, val_scene_dataset
 from z3d.train.frozen_backbone import scene_dataset as build_scene_dataset
-from z3d.train.loop import TrainConfig
+from z3d.train.loop import TrainConfig, unwrap_model
 from z3d.train.sampler import sample_generator
+from z3d.utils.io import resolve_model_dir
 from z3d.utils.runtime import bf16_supported
 
 log = logging.getLogger(__name__)
@@ -168,18 +169,6 @@ class DDTrainModule(nn.Module):
         return self.dd.flow_loss(taps, x0_patches, pose12, grid=grid, generators=generators)
 
 
-def _unwrap(model: nn.Module) -> nn.Module:
-    return getattr(model, "module", model)  # DistributedDataParallel keeps the model in .module
-
-
-def resolve_model_dir(path: str | Path) -> Path:
-    """A saved model directory, given either it or a run directory holding ``model/``."""
-    path = Path(path)
-    if (path / "model" / "config.json").is_file() and not (path / WEIGHTS_NAME).is_file():
-        return path / "model"
-    return path
-
-
 def _sample_key(meta: dict[str, Any]) -> tuple:
     return (meta.get("dataset"), meta.get("scene"), tuple(meta["source_idx"]), tuple(meta["target_idx"]))
 
@@ -233,7 +222,7 @@ class DDTask(FrozenBackboneTask):
     def loss(
         self, model: nn.Module, batch: dict[str, Any], *, seed: int
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        dd: DepthDiffusionModel = _unwrap(model).dd
+        dd: DepthDiffusionModel = unwrap_model(model).dd
         sample: Z3DSample = batch["sample"]
         src, tgt = sample.sources, sample.targets
         device = dd.standardizer.mean.device
@@ -248,7 +237,7 @@ class DDTask(FrozenBackboneTask):
 
     def export(self, model: nn.Module, directory: Path) -> None:
         """Save the (EMA) denoiser and statistics; loadable with ``load_depth_diffusion``."""
-        trained: DDTrainModule = _unwrap(model)  # type: ignore[assignment]
+        trained: DDTrainModule = unwrap_model(model)  # type: ignore[assignment]
         save_model_dir(
             directory,
             arch="depth_diffusion",

@@ -76,6 +76,11 @@ class TrainResult:
     history: list[tuple[int, float]]
 
 
+def unwrap_model(model: nn.Module) -> nn.Module:
+    """The model inside a ``DistributedDataParallel`` wrapper (which keeps it in ``.module``), else itself."""
+    return getattr(model, "module", model)
+
+
 def _reset_accelerate_state() -> None:
     """Forget accelerate's process-wide singleton state between runs of one process.
 

@@ -26,12 +26,12 @@ from z3d.train.dd_task import (
     BaselineDataConfig,
     build_scene_dataset,
     collate_positioned,
-    resolve_model_dir,
     val_scene_dataset,
 )
-from z3d.train.loop import TrainConfig
+from z3d.train.loop import TrainConfig, unwrap_model
 from z3d.train.optim import OptimConfig
 from z3d.train.sampler import sample_generator
+from z3d.utils.io import resolve_model_dir
 
 __all__ = ["LVSM_PRESETS", "LVSMTask", "LVSMTrainConfig", "lvsm_toy"]
 
@@ -120,7 +120,7 @@ class LVSMTask:
         return lvsm_loss(pred, tgt.images.to(device), self.config.loss)
 
     def export(self, model: nn.Module, directory: Path) -> None:
-        save_lvsm(getattr(model, "module", model), directory)
+        save_lvsm(unwrap_model(model), directory)
 
 
 def lvsm_toy() -> LVSMTrainConfig:

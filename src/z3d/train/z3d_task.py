@@ -34,10 +34,11 @@ from z3d.diffusion.dit import dit_tiny, dit_vggt_1b
 from z3d.model import Z3DConfig, Z3DModel, relative_pose12
 from z3d.train.features import CachedFeatures, FeatureCache, encode_features, source0_depth_scale
 from z3d.train.frozen_backbone import FrozenBackboneTask, scene_dataset, val_scene_dataset
-from z3d.train.loop import TrainConfig, TrainResult, train
+from z3d.train.loop import TrainConfig, TrainResult, train, unwrap_model
 from z3d.train.optim import OptimConfig
 from z3d.train.sampler import sample_generator
 from z3d.utils.config import config_to_dict
+from z3d.utils.io import resolve_model_dir
 
 log = logging.getLogger(__name__)
 RUN_CONFIG_NAME = "run_config.json"  # the run directory's resolved config (as every `z3d train` family)
@@ -263,18 +264,6 @@ class Z3DTrainModule(nn.Module):
         return z3d.flow_loss(list(taps), tokens, pose12, grid=grid, generators=generators)
 
 
-def _unwrap(model: nn.Module) -> nn.Module:
-    return getattr(model, "module", model)  # DistributedDataParallel keeps the model in .module
-
-
-def resolve_init_dir(path: str | Path) -> Path:
-    """A saved pipeline directory, given either it or a run directory holding ``model/``."""
-    path = Path(path)
-    if (path / "model" / "config.json").is_file() and not (path / "model.safetensors").is_file():
-        return path / "model"
-    return path
-
-
 # -- the task ---------------------------------------------------------------------------------
 class Z3DTask(FrozenBackboneTask):
     """:class:`~z3d.train.loop.TrainTask` of Z3D.
@@ -330,7 +319,7 @@ class Z3DTask(FrozenBackboneTask):
         if has_init:
             from z3d.pipeline import WEIGHTS_NAME, load_z3d_weights, read_pipeline_config
 
-            init_dir = resolve_init_dir(cfg.init)  # type: ignore[arg-type]
+            init_dir = resolve_model_dir(cfg.init)  # type: ignore[arg-type]
             init_config, _, _ = read_pipeline_config(init_dir)
             if init_config.dit != cfg.model.dit:
                 raise ValueError(f"init: {init_dir} has a different DiT config than this run's model.dit")
@@ -391,7 +380,7 @@ class Z3DTask(FrozenBackboneTask):
         """Save the (EMA) weights as a :class:`~z3d.pipeline.Z3DPipeline` directory."""
         from z3d.pipeline import PreprocessConfig, Z3DPipeline
 
-        trained: Z3DTrainModule = _unwrap(model)  # type: ignore[assignment]
+        trained: Z3DTrainModule = unwrap_model(model)  # type: ignore[assignment]
         backbone = self.load_backbone()
         with torch.random.fork_rng(devices=[]):
             final = Z3DModel(self.config.model, backbone)

@@ -1,4 +1,4 @@
-"""Atomic file writing: nothing half-written is ever left behind."""
+"""Files on disk: atomic writing (nothing half-written is ever left behind), JSON objects, model dirs."""
 
 from __future__ import annotations
 
@@ -10,6 +10,9 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
+
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
 
 
 @contextmanager
@@ -75,3 +78,11 @@ def read_json_object(path: str | os.PathLike, *, error: type[Exception] = ValueE
     if not isinstance(payload, dict):
         raise error(f"{path}: expected a JSON object, got {type(payload).__name__}")
     return payload
+
+
+def resolve_model_dir(path: str | os.PathLike) -> Path:
+    """A saved model directory, given either it or a run directory holding ``model/``."""
+    path = Path(path)
+    if (path / "model" / CONFIG_NAME).is_file() and not (path / WEIGHTS_NAME).is_file():
+        return path / "model"
+    return path

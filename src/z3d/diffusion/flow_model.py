@@ -1,0 +1,92 @@
+"""What Z3D and the Depth Diffusion baseline share: a frozen encoder, a DiT, standardised flow matching.
+
+Both diffuse a per-view token tensor ``[B, S_tgt, P, C]`` (Z3D: the 3DFM's target-tap tokens;
+DD: log-depth patches) under the same objective and sampler; they differ in what the tokens
+are and how they are decoded, which the subclasses add.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Protocol
+
+import torch
+from torch import nn
+
+from z3d.diffusion.dit import DiT, DiTConfig
+from z3d.diffusion.normalization import TokenStandardizer
+from z3d.diffusion.objective import flow_matching_loss
+from z3d.diffusion.sampling import sample_tokens
+from z3d.diffusion.schedules import FlowMatchingConfig
+
+
+class FlowModelConfig(Protocol):
+    """The fields :class:`FrozenEncoderFlowModel` reads from its subclass's config."""
+
+    dit: DiTConfig
+    flow: FlowMatchingConfig
+
+
+class FrozenEncoderFlowModel(nn.Module):
+    """A frozen encoder (the 3DFM), a trainable DiT denoiser and per-channel token statistics.
+
+    Args:
+        config: the subclass's configuration (``dit`` and ``flow`` are read here).
+        backbone: the frozen encoder; kept in eval mode and without gradients.
+        token_dim: channels of the diffused tokens (the standardiser's size).
+    """
+
+    def __init__(self, config: FlowModelConfig, backbone: nn.Module, *, token_dim: int) -> None:
+        super().__init__()
+        self.config = config
+        self.backbone = backbone.eval().requires_grad_(False)
+        self.denoiser = DiT(config.dit)
+        self.standardizer = TokenStandardizer(token_dim)
+
+    def train(self, mode: bool = True) -> FrozenEncoderFlowModel:
+        super().train(mode)
+        self.backbone.eval()  # frozen: never in training mode
+        return self
+
+    def flow_loss(
+        self,
+        sources: Sequence[torch.Tensor],
+        x0_tokens: torch.Tensor,
+        pose12: torch.Tensor,
+        *,
+        grid: tuple[int, int],
+        generators: Sequence[torch.Generator],
+    ) -> torch.Tensor:
+        """Velocity MSE of one batch (one generator per sample: noise independent of batching).
+
+        Shapes:
+            sources ``L x [B, S_src, P, C_src]``, x0_tokens ``[B, S_tgt, P, C]``, pose12 ``[B, S_tgt, 12]``.
+        """
+        x0 = self.standardizer.normalize(x0_tokens.float())
+        return flow_matching_loss(
+            self.denoiser, x0, sources, pose12, grid=grid, generators=generators, flow=self.config.flow
+        )
+
+    @torch.no_grad()
+    def sample(
+        self,
+        sources: Sequence[torch.Tensor],
+        pose12: torch.Tensor,
+        *,
+        grid: tuple[int, int],
+        num_steps: int | None = None,
+        generator: torch.Generator | None = None,
+        use_cache: bool = True,
+    ) -> torch.Tensor:
+        """Sample de-standardised target tokens ``[B, S_tgt, P, C]`` (float32)."""
+        tokens = sample_tokens(
+            self.denoiser,
+            sources=sources,
+            pose12=pose12,
+            grid=grid,
+            config=self.config.flow,
+            generator=generator,
+            num_steps=num_steps,
+            use_cache=use_cache,
+        )
+        return self.standardizer.denormalize(tokens)
