@@ -1,0 +1,83 @@
+#!/usr/bin/env bash
+# The toy models on a trained tiny 3DFM: the exact commands behind docs/models.md.
+#
+#   BB=/work/data/checkpoints/backbone_toy D=/work/data/toy112 R=/work/data/runs C=/work/data/cache \
+#       bash docs/train_toy.sh [STEP ...]
+#
+# STEP: features_1to1 z3d_s1 features_2to4 z3d_s2 dd_s1 dd_s2 lvsm (default: all, in that order).
+# Re-runnable: a finished run (OUT/model/config.json) is skipped, a begun one resumes from its last
+# checkpoint, a finished feature cache is kept. Each step's wall time goes to $R/train_toy.log.
+set -euo pipefail
+
+BB=${BB:-/work/data/checkpoints/backbone_toy}
+D=${D:-/work/data/toy112}
+R=${R:-/work/data/runs}
+C=${C:-/work/data/cache}
+export OMP_NUM_THREADS=1 # one torch thread per run is fastest for these sizes on 2 cores
+LOG=$R/train_toy.log
+mkdir -p "$R" "$C"
+
+timed() { # NAME CMD...: run CMD, log its start, end and wall time
+  local name=$1 start
+  shift
+  start=$(date +%s)
+  echo "$(date -u +%FT%TZ) start $name: $*" >>"$LOG"
+  "$@"
+  echo "$(date -u +%FT%TZ) done $name in $(($(date +%s) - start)) s" >>"$LOG"
+}
+
+train() { # OUT CMD...: skip a finished run, resume a begun one
+  local out=$1
+  shift
+  if [[ -f $out/model/config.json ]]; then
+    echo "skip $out (finished)"
+  elif compgen -G "$out/checkpoints/step_*" >/dev/null; then
+    timed "$(basename "$out")" "$@" --resume
+  else
+    timed "$(basename "$out")" "$@"
+  fi
+}
+
+features() { # SETTING SPLIT
+  [[ -f $C/toy_$1_$2/index.json ]] && { echo "skip cache $1 $2 (finished)"; return; }
+  timed "features_$1_$2" z3d features --backbone "$BB" --data "$D" --split "$2" --setting "$1" \
+    --out "$C/toy_$1_$2" --bf16 --batch-size 16
+}
+
+step_features_1to1() { features 1to1 train && features 1to1 test; }
+step_features_2to4() { features 2to4 train && features 2to4 test; }
+
+# Z3D from the feature caches (the same samples as on the fly, each encoded once).
+step_z3d_s1() {
+  train "$R/z3d_s1" z3d train z3d --config toy --stage 1 --backbone "$BB" --data "$D" \
+    --features "$C/toy_1to1_train" --out "$R/z3d_s1" --threads 1 \
+    --set data.val_features="$C/toy_1to1_test" --set train.seed=0
+}
+step_z3d_s2() {
+  train "$R/z3d_s2" z3d train z3d --config toy --stage 2 --backbone "$BB" --data "$D" --init "$R/z3d_s1/model" \
+    --features "$C/toy_2to4_train" --out "$R/z3d_s2" --threads 1 \
+    --set data.val_features="$C/toy_2to4_test" --set train.seed=0
+}
+
+# DD on the fly: the task keeps each sample's 3DFM depth patches in memory, so after the first
+# epoch a step costs only the denoiser. Stage 1 runs the preset's 4000 steps; stage 2's first
+# epoch (7559 samples, each encoded once) is the expensive part, so 2000 steps fit the budget.
+step_dd_s1() {
+  train "$R/dd_s1" z3d train dd --data "$D" --backbone "$BB" --out "$R/dd_s1" --threads 1 --steps 4000
+}
+step_dd_s2() {
+  train "$R/dd_s2" z3d train dd --preset dd_toy_2to4 --data "$D" --backbone "$BB" --init "$R/dd_s1/model" \
+    --out "$R/dd_s2" --threads 1 --steps 2000
+}
+
+# LVSM does not use the 3DFM (it renders RGB; the 3DFM reads its output at evaluation).
+step_lvsm() {
+  train "$R/lvsm" z3d train lvsm --data "$D" --out "$R/lvsm" --threads 1 --steps 2000
+}
+
+steps=("$@")
+[[ ${#steps[@]} -eq 0 ]] && steps=(features_1to1 z3d_s1 features_2to4 z3d_s2 dd_s1 dd_s2 lvsm)
+for s in "${steps[@]}"; do
+  declare -F "step_$s" >/dev/null || { echo "train_toy.sh: unknown step '$s'" >&2; exit 2; }
+  "step_$s"
+done

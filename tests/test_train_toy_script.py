@@ -1,0 +1,71 @@
+"""docs/train_toy.sh: finished runs are skipped, begun ones resumed, fresh ones started (z3d stubbed)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "docs" / "train_toy.sh"
+
+pytestmark = pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
+
+
+@pytest.fixture()
+def env(tmp_path: Path) -> dict[str, str]:
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    stub = bin_dir / "z3d"
+    stub.write_text('#!/usr/bin/env bash\necho "$*" >> "$Z3D_CALLS"\n')
+    stub.chmod(0o755)
+    return {
+        **os.environ,
+        "PATH": f"{bin_dir}:{os.environ['PATH']}",
+        "Z3D_CALLS": str(tmp_path / "calls.txt"),
+        "BB": str(tmp_path / "bb"),
+        "D": str(tmp_path / "data"),
+        "R": str(tmp_path / "runs"),
+        "C": str(tmp_path / "cache"),
+    }
+
+
+def _run(env: dict[str, str], *steps: str) -> tuple[subprocess.CompletedProcess, list[str]]:
+    result = subprocess.run(["bash", str(SCRIPT), *steps], env=env, capture_output=True, text=True)
+    calls = Path(env["Z3D_CALLS"])
+    return result, calls.read_text().splitlines() if calls.is_file() else []
+
+
+def test_fresh_begun_and_finished_runs(env: dict[str, str]) -> None:
+    runs = Path(env["R"])
+    result, calls = _run(env, "z3d_s1", "dd_s1")
+    assert result.returncode == 0, result.stderr
+    assert len(calls) == 2 and calls[0].startswith("train z3d --config toy --stage 1")
+    assert "--features" in calls[0] and "--resume" not in calls[0]
+    assert calls[1].startswith("train dd") and "--steps 4000" in calls[1]
+    assert "done z3d_s1" in (runs / "train_toy.log").read_text()
+
+    (runs / "z3d_s1" / "checkpoints" / "step_00000500").mkdir(parents=True)  # begun
+    (runs / "dd_s1" / "model").mkdir(parents=True)
+    (runs / "dd_s1" / "model" / "config.json").write_text("{}")  # finished
+    Path(env["Z3D_CALLS"]).unlink()
+    result, calls = _run(env, "z3d_s1", "dd_s1")
+    assert result.returncode == 0, result.stderr
+    assert len(calls) == 1 and calls[0].endswith("--resume")
+    assert "skip" in result.stdout and "dd_s1" in result.stdout
+
+
+def test_finished_feature_cache_is_kept(env: dict[str, str]) -> None:
+    cache = Path(env["C"]) / "toy_1to1_train"
+    cache.mkdir(parents=True)
+    (cache / "index.json").write_text("{}")
+    result, calls = _run(env, "features_1to1")
+    assert result.returncode == 0, result.stderr
+    assert len(calls) == 1 and "--split test" in calls[0] and "--setting 1to1" in calls[0]
+
+
+def test_unknown_step_is_an_error(env: dict[str, str]) -> None:
+    result, calls = _run(env, "nope")
+    assert result.returncode == 2 and "unknown step 'nope'" in result.stderr and not calls
