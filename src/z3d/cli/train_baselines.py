@@ -27,6 +27,16 @@ import typer
 RUN_CONFIG_NAME = "run_config.json"
 _SET_HELP = "dotted override key=value of the run config, e.g. train.batch_size=4 (repeatable)"
 
+# The options both commands share (an OptionInfo default may serve several commands).
+_DATA = typer.Option(..., "--data", help="dataset root holding <split>/<scene>/")
+_OUT = typer.Option(..., "--out", help="run directory: checkpoints, logs, history, model/")
+_STEPS = typer.Option(None, "--steps", min=1, help="optimiser steps (default: the preset's)")
+_RESUME = typer.Option(False, "--resume", help="continue from the latest checkpoint in --out")
+_OVERRIDES = typer.Option(None, "--set", help=_SET_HELP)
+_CPU = typer.Option(False, "--cpu", help="train on the CPU even when a GPU is present")
+_THREADS = typer.Option(None, "--threads", min=1, help="torch CPU threads (1 on a busy machine)")
+_PRINT_CONFIG = typer.Option(False, "--print-config", help="print the resolved config and exit")
+
 
 def apply_overrides(config: Any, overrides: list[str]) -> Any:
     """``config`` with ``key.sub=value`` overrides applied (validated by the dataclasses).
@@ -95,21 +105,19 @@ def _print(config: Any) -> None:
 
 
 def dd_command(
-    data: Path = typer.Option(..., "--data", help="dataset root holding <split>/<scene>/"),
-    out: Path = typer.Option(..., "--out", help="run directory: checkpoints, logs, history, model/"),
+    data: Path = _DATA,
+    out: Path = _OUT,
     backbone: Path | None = typer.Option(None, "--backbone", help="z3d directory of the frozen 3DFM"),
     preset: str = typer.Option("dd_toy", "--preset", help="dd_toy (1->1) or dd_toy_2to4 (2->4, with --init)"),
     init: Path | None = typer.Option(
         None, "--init", help="stage-1 DD model (or run) directory to start from"
     ),
-    steps: int | None = typer.Option(None, "--steps", min=1, help="optimiser steps (default: the preset's)"),
-    resume: bool = typer.Option(False, "--resume", help="continue from the latest checkpoint in --out"),
-    overrides: list[str] | None = typer.Option(None, "--set", help=_SET_HELP),
-    cpu: bool = typer.Option(False, "--cpu", help="train on the CPU even when a GPU is present"),
-    threads: int | None = typer.Option(
-        None, "--threads", min=1, help="torch CPU threads (1 on a busy machine)"
-    ),
-    print_config: bool = typer.Option(False, "--print-config", help="print the resolved config and exit"),
+    steps: int | None = _STEPS,
+    resume: bool = _RESUME,
+    overrides: list[str] | None = _OVERRIDES,
+    cpu: bool = _CPU,
+    threads: int | None = _THREADS,
+    print_config: bool = _PRINT_CONFIG,
 ) -> None:
     """Train the Depth Diffusion baseline: Z3D's DiT on the 3DFM's depth patches."""
     from z3d.train.dd_task import DD_PRESETS, DDTask
@@ -133,18 +141,16 @@ def dd_command(
 
 
 def lvsm_command(
-    data: Path = typer.Option(..., "--data", help="dataset root holding <split>/<scene>/"),
-    out: Path = typer.Option(..., "--out", help="run directory: checkpoints, logs, history, model/"),
+    data: Path = _DATA,
+    out: Path = _OUT,
     preset: str = typer.Option("lvsm_toy", "--preset", help="lvsm_toy"),
     init: Path | None = typer.Option(None, "--init", help="LVSM model (or run) directory to start from"),
-    steps: int | None = typer.Option(None, "--steps", min=1, help="optimiser steps (default: the preset's)"),
-    resume: bool = typer.Option(False, "--resume", help="continue from the latest checkpoint in --out"),
-    overrides: list[str] | None = typer.Option(None, "--set", help=_SET_HELP),
-    cpu: bool = typer.Option(False, "--cpu", help="train on the CPU even when a GPU is present"),
-    threads: int | None = typer.Option(
-        None, "--threads", min=1, help="torch CPU threads (1 on a busy machine)"
-    ),
-    print_config: bool = typer.Option(False, "--print-config", help="print the resolved config and exit"),
+    steps: int | None = _STEPS,
+    resume: bool = _RESUME,
+    overrides: list[str] | None = _OVERRIDES,
+    cpu: bool = _CPU,
+    threads: int | None = _THREADS,
+    print_config: bool = _PRINT_CONFIG,
 ) -> None:
     """Train the LVSM view synthesiser of the LVSM + 3DFM baseline (RGB only; no 3DFM needed)."""
     from z3d.train.lvsm_task import LVSM_PRESETS, LVSMTask

@@ -54,7 +54,9 @@ class LDIDataConfig:
         train_split / eval_split: splits the probe is trained / scored on.
         num_sources / num_targets: views per sample (all of them are probed).
         sequence_key: mined sequences to draw from; None: the setting's, or on-the-fly.
+        overlap_range: co-visibility band of the targets (see ``SceneDataset``); None: any.
         resolution: ``(H, W)``; None keeps the stored size.
+        length: items per epoch of the training set (None: one per mined sequence).
         max_baseline_samples / max_eval_samples: evenly spaced items used (None: all).
         eval_batch_size: samples per evaluation batch.
         seed: seed of the per-item generators.
@@ -66,7 +68,9 @@ class LDIDataConfig:
     num_sources: int = 1
     num_targets: int = 1
     sequence_key: str | None = None
+    overlap_range: tuple[float, float] | None = None
     resolution: tuple[int, int] | None = None
+    length: int | None = None
     max_baseline_samples: int | None = 2000
     max_eval_samples: int | None = 400
     eval_batch_size: int = 4
@@ -98,20 +102,9 @@ class LDIProbeTaskConfig:
 
 def ldi_dataset(config: LDIDataConfig, split: str) -> Dataset:
     """A :class:`~z3d.data.dataset.SceneDataset` of ``split`` with LDI."""
-    from z3d.data.dataset import SceneDataset
+    from z3d.train.frozen_backbone import scene_dataset
 
-    if not config.root:
-        raise ValueError("data.root: no dataset directory given (pass --data DIR)")
-    return SceneDataset(
-        config.root,
-        split,
-        num_sources=config.num_sources,
-        num_targets=config.num_targets,
-        sequence_key=config.sequence_key,
-        resolution=config.resolution,
-        seed=config.seed,
-        load_ldi=True,
-    )
+    return scene_dataset(config, split, load_ldi=True)
 
 
 def load_probe_backbone(path: str | None) -> nn.Module:

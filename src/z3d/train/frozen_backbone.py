@@ -20,15 +20,13 @@ from torch.utils.data import Dataset
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FrozenBackboneTask", "SceneDataFields", "scene_dataset", "val_scene_dataset"]
+__all__ = ["FrozenBackboneTask", "SceneDataFields", "TrainDataFields", "scene_dataset", "val_scene_dataset"]
 
 
 class SceneDataFields(Protocol):
-    """The fields of a data config that choose scene samples (``Z3DDataConfig``, ``BaselineDataConfig``)."""
+    """The fields of a data config that choose scene samples (Z3D's, the baselines', the LDI probe's)."""
 
     root: str | None
-    split: str
-    val_split: str | None
     num_sources: int
     num_targets: int
     sequence_key: str | None
@@ -38,8 +36,15 @@ class SceneDataFields(Protocol):
     seed: int
 
 
-def scene_dataset(config: SceneDataFields, split: str) -> Dataset:
-    """A :class:`~z3d.data.dataset.SceneDataset` of ``split`` (no LDI: these tasks do not use it)."""
+class TrainDataFields(SceneDataFields, Protocol):
+    """A training data config: scene fields plus the validation split (``Z3DDataConfig``, ``BaselineDataConfig``)."""
+
+    split: str
+    val_split: str | None
+
+
+def scene_dataset(config: SceneDataFields, split: str, *, load_ldi: bool = False) -> Dataset:
+    """A :class:`~z3d.data.dataset.SceneDataset` of ``split`` (LDI only when asked: the probe's)."""
     from z3d.data.dataset import SceneDataset
 
     if not config.root:
@@ -54,11 +59,11 @@ def scene_dataset(config: SceneDataFields, split: str) -> Dataset:
         resolution=config.resolution,
         seed=config.seed,
         length=config.length,
-        load_ldi=False,
+        load_ldi=load_ldi,
     )
 
 
-def val_scene_dataset(config: SceneDataFields) -> Dataset | None:
+def val_scene_dataset(config: TrainDataFields) -> Dataset | None:
     """The validation dataset, or None when ``val_split`` is unset, absent or unusable."""
     if config.val_split is None or not config.root or not (Path(config.root) / config.val_split).is_dir():
         return None
