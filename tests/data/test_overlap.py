@@ -17,6 +17,7 @@ from z3d.data.overlap import (
     pixel_stride,
     random_walk_cameras,
     scene_overlap,
+    seen_by_views,
     subsample_views,
 )
 
@@ -153,3 +154,23 @@ def test_scene_overlap_lookup_subgrid_is_exact() -> None:
     expected = overlap_matrix(depth[:, ::2, ::2].float(), K_half.float(), T.float(), config=cfg)
     np.testing.assert_allclose(full, expected.numpy(), atol=1e-6)
     assert np.abs(full - overlap_matrix(depth, K, T).numpy()).max() < 0.1  # close to full resolution
+
+
+def test_seen_by_views_per_pixel() -> None:
+    depth, K, T = _views(5, seed=4)
+    # Per pixel at stride 1, the share of view 0 seen by view 1 is the directional overlap.
+    seen = seen_by_views(depth[:1], K[:1], T[:1], depth[1:2], K[1:2], T[1:2])  # [1, H, W]
+    o = directional_overlap(depth, K, T, config=OverlapConfig(max_points=H * W))
+    valid = depth[0] > 0
+    assert abs(float(seen[0][valid].double().mean()) - float(o[0, 1])) < 1e-9
+    # A view sees all of itself; several others see at least what each one sees.
+    assert bool(seen_by_views(depth[:1], K[:1], T[:1], depth[:1], K[:1], T[:1])[0][valid].all())
+    union = seen_by_views(depth[:1], K[:1], T[:1], depth[1:], K[1:], T[1:])
+    assert bool((union | ~seen).all()) and int(union.sum()) >= int(seen.sum())
+    # A nearer surface in front of the other view hides what it used to see.
+    hidden = seen_by_views(depth[:1], K[:1], T[:1], 0.5 * depth[1:2], K[1:2], T[1:2])
+    assert float(seen.double().mean()) > 0.3 and not bool(hidden.any())
+    # Invalid pixels are never seen.
+    holes = depth[:1].clone()
+    holes[:, :4] = 0.0
+    assert not bool(seen_by_views(holes, K[:1], T[:1], depth[1:2], K[1:2], T[1:2])[:, :4].any())

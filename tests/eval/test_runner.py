@@ -9,7 +9,18 @@ import torch
 
 from z3d.eval.loading import build_methods, method_sources
 from z3d.eval.methods import METHOD_NAMES, ORACLE, REPROJECTION, Z3D
-from z3d.eval.metrics.names import ABS_REL, ACC_MEAN, COMP_MEAN, DELTA1, GRAD_WASSERSTEIN
+from z3d.eval.metrics.names import (
+    ABS_REL,
+    ABS_REL_SEEN,
+    ABS_REL_UNSEEN,
+    ACC_MEAN,
+    COMP_MEAN,
+    DELTA1,
+    DELTA1_SEEN,
+    DELTA1_UNSEEN,
+    GRAD_WASSERSTEIN,
+    UNSEEN_FRACTION,
+)
 from z3d.eval.records import load_record
 from z3d.eval.runner import (
     HOLE_FRACTION,
@@ -43,6 +54,12 @@ def test_every_method_scored(eval_world, methods_1to1, tmp_path):
             assert math.isfinite(row[key]), (row["method"], key)
         assert 0.0 <= row[DELTA1] <= 1.0 and row[ABS_REL] >= 0.0
         assert (HOLE_FRACTION in row) == (row["method"] == REPROJECTION)
+        assert 0.0 <= row[UNSEEN_FRACTION] <= 1.0
+        assert (ABS_REL_SEEN in row) or row[UNSEEN_FRACTION] > 0.9
+    by_sample = {}
+    for row in rows:  # visibility is of the sample (dataset depth), not of the method
+        by_sample.setdefault(row["sample_id"], set()).add(row[UNSEEN_FRACTION])
+    assert all(len(v) == 1 for v in by_sample.values())
     assert all(r[GRAD_WASSERSTEIN] >= 0 for r in rows if GRAD_WASSERSTEIN in r)
     assert read_results(tmp_path / SAMPLES_NAME) == rows
     records = sorted((tmp_path / "predictions").glob("*.npz"))
@@ -101,6 +118,31 @@ def test_score_prediction_hand_values():
     assert metrics[ABS_REL] == pytest.approx(0.0, abs=1e-6) and scales[1] == 1.0
     with pytest.raises(ValueError, match="gt_valid"):
         score_prediction(gt, gt, torch.zeros_like(valid), K, poses, config=EvalConfig())
+
+
+def test_seen_and_unseen_regions_are_scored_apart():
+    """Exact where the sources saw, flat where they did not: the regions' metrics say so."""
+    S, H, W = 2, 16, 16
+    gt = 2.0 + 2.0 * torch.rand(S, H, W, generator=torch.Generator().manual_seed(0))
+    seen = torch.ones(S, H, W, dtype=torch.bool)
+    seen[:, :, 12:] = False  # a quarter of each view hidden from the sources
+    pred = torch.where(seen, gt, torch.full_like(gt, 3.0))  # a blurred guess where nothing was seen
+    K = torch.tensor([[8.0, 0, 7.5], [0, 8.0, 7.5], [0, 0, 1]]).expand(S, 3, 3)
+    poses = torch.eye(4).expand(S, 4, 4)
+    valid = torch.ones(S, H, W, dtype=torch.bool)
+    metrics, _, _ = score_prediction(pred, gt, valid, K, poses, config=EvalConfig(), seen=seen)
+    assert metrics[UNSEEN_FRACTION] == pytest.approx(0.25)
+    # one alignment per view, fitted on all its pixels (the robust fit follows the exact majority)
+    assert metrics[ABS_REL_SEEN] < 0.01 and metrics[DELTA1_SEEN] == 1.0
+    assert metrics[ABS_REL_UNSEEN] > 0.1 and metrics[DELTA1_UNSEEN] < 0.8
+    assert metrics[ABS_REL_SEEN] < metrics[ABS_REL] < metrics[ABS_REL_UNSEEN]
+    # A region with too few pixels gets no entry; without a mask there are no region metrics.
+    tiny = torch.ones(S, H, W, dtype=torch.bool)
+    tiny[0, 0, :3] = False
+    metrics, _, _ = score_prediction(pred, gt, valid, K, poses, config=EvalConfig(), seen=tiny)
+    assert ABS_REL_UNSEEN not in metrics and ABS_REL_SEEN in metrics
+    metrics, _, _ = score_prediction(pred, gt, valid, K, poses, config=EvalConfig())
+    assert UNSEEN_FRACTION not in metrics
 
 
 def test_config_raises():

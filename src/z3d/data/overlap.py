@@ -285,6 +285,48 @@ def directional_overlap_loop(
     return out
 
 
+def seen_by_views(
+    depth: torch.Tensor,
+    K: torch.Tensor,
+    cam_from_world: torch.Tensor,
+    other_depth: torch.Tensor,
+    other_K: torch.Tensor,
+    other_cam_from_world: torch.Tensor,
+    *,
+    config: OverlapConfig | None = None,
+) -> torch.Tensor:
+    """Per pixel of each view: does any of the *other* views see its surface point?
+
+    The co-visibility rule per pixel, at full resolution: a valid pixel is lifted with its own
+    depth, projected into every other view and accepted where it lands inside the image, in
+    front of the camera and within the depth tolerance of that view's depth (so a point
+    hidden behind a nearer surface is not seen). Evaluation uses it to split a target view
+    into the part the sources saw and the part a method must hallucinate.
+
+    Shapes:
+        depth [N, H, W], K [N, 3, 3], cam_from_world [N, 4, 4]; other_depth [M, H', W'],
+        other_K [M, 3, 3], other_cam_from_world [M, 4, 4] -> seen [N, H, W] bool (False on
+        invalid pixels).
+    """
+    cfg = config or OverlapConfig()
+    check_shapes(
+        depth=(depth, "N H W"), K=(K, "N 3 3"), cam_from_world=(cam_from_world, "N 4 4"),
+        other_depth=(other_depth, "M H2 W2"), other_K=(other_K, "M 3 3"),
+        other_cam_from_world=(other_cam_from_world, "M 4 4"),
+    )  # fmt: skip
+    dtype = torch.float64
+    depth, other_depth = depth.to(dtype), other_depth.to(dtype)
+    other_depth = torch.where(torch.isfinite(other_depth) & (other_depth > 0), other_depth, 0.0)
+    N, H, W = depth.shape
+    points, valid = _source_points(depth, K.to(dtype), cam_from_world.to(dtype), stride=1)  # [N, HW, 3]
+    seen = torch.zeros(N, H * W, dtype=torch.bool)
+    other_K, other_cam_from_world = other_K.to(dtype), other_cam_from_world.to(dtype)
+    for j in range(other_depth.shape[0]):
+        uv, z = project_points(points, other_K[j], other_cam_from_world[j])  # [N, HW, 2], [N, HW]
+        seen |= _accept(uv, z, other_depth, torch.tensor(j), cfg)
+    return (seen & valid).reshape(N, H, W)
+
+
 def overlap_matrix_loop(
     depth: torch.Tensor,
     K: torch.Tensor,

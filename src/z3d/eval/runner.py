@@ -10,6 +10,14 @@ Completion (§14); the depth-gradient statistics of the aligned prediction are c
 the ground truth's (the smoothness figure); reprojection also records the fraction of
 target pixels no source saw.
 
+Seen and unseen pixels: from the dataset's depth, each valid target pixel is *seen* when
+some source view sees its surface point (the co-visibility rule per pixel,
+:func:`z3d.data.overlap.seen_by_views`: in the source's frustum, in front, within 5 % of the
+source's depth, so occluded points are unseen). After the per-view alignment on all valid
+pixels, AbsRel and δ<1.25 are also pooled over each sample's seen and its unseen pixels
+(``abs_rel_seen`` … ``delta1_unseen``, when the region has at least
+``MIN_REGION_PIXELS``): the unseen ones are what a method has to hallucinate.
+
 Ground truth (``gt``): ``true`` uses the dataset's depth; ``3dfm`` the 3DFM's depth of the
 real target images seen after the sources (DECISIONS §15), on the pixels where the dataset
 has depth; the oracle is then the ground truth itself and is skipped.
@@ -35,12 +43,23 @@ import numpy as np
 import torch
 
 from z3d.data.dataset import SceneDataset
+from z3d.data.overlap import seen_by_views
 from z3d.data.sample import Z3DSample
 from z3d.eval.methods import EvalMethod, MethodOutput, joint_3dfm_depth
 from z3d.eval.metrics.alignment import AlignmentConfig, align_with_config
 from z3d.eval.metrics.depth import depth_metrics
 from z3d.eval.metrics.gradients import compare_depth_gradients
-from z3d.eval.metrics.names import HOLE_FRACTION, NUM_VALID
+from z3d.eval.metrics.names import (
+    ABS_REL,
+    ABS_REL_SEEN,
+    ABS_REL_UNSEEN,
+    DELTA1,
+    DELTA1_SEEN,
+    DELTA1_UNSEEN,
+    HOLE_FRACTION,
+    NUM_VALID,
+    UNSEEN_FRACTION,
+)
 from z3d.eval.metrics.pointcloud import PointCloudConfig, evaluate_pointcloud
 from z3d.eval.records import PredictionRecord, save_record
 from z3d.model import source_depth_scale
@@ -51,6 +70,7 @@ log = logging.getLogger(__name__)
 __all__ = [
     "DEFAULT_QUERY_POINTS",
     "HOLE_FRACTION",
+    "MIN_REGION_PIXELS",
     "SAMPLES_NAME",
     "EvalConfig",
     "GroundTruth",
@@ -62,6 +82,7 @@ __all__ = [
 ]
 
 GroundTruth = Literal["true", "3dfm"]
+MIN_REGION_PIXELS = 100  # fewer seen / unseen pixels in a sample: no region metric for it
 SAMPLES_NAME = "samples.jsonl"
 PREDICTIONS_DIR = "predictions"
 _PROTOCOLS = {"1to1": (1, 1), "2to4": (2, 4)}
@@ -186,15 +207,19 @@ def score_prediction(
     cam_from_world: torch.Tensor,
     *,
     config: EvalConfig,
+    seen: torch.Tensor | None = None,
 ) -> tuple[dict[str, float], torch.Tensor, torch.Tensor]:
     """Metrics of one sample's prediction, the aligned depth and each view's alignment scale.
 
     Views without a valid GT pixel are skipped; depth metrics are means over the remaining
     target views, point-cloud metrics are of their union, gradient metrics pool their pixels.
+    With ``seen`` (the target pixels some source sees), AbsRel and δ<1.25 are also pooled over
+    the seen and the unseen valid pixels of the scored views.
 
     Shapes:
-        depth, gt_depth, gt_valid [S_tgt, H, W]; K [S_tgt, 3, 3]; cam_from_world [S_tgt, 4, 4]
-        -> aligned [S_tgt, H, W] (unscored views left as predicted), scales [S_tgt] (1 there).
+        depth, gt_depth, gt_valid, seen [S_tgt, H, W]; K [S_tgt, 3, 3]; cam_from_world
+        [S_tgt, 4, 4] -> aligned [S_tgt, H, W] (unscored views left as predicted), scales
+        [S_tgt] (1 there).
     """
     valid = gt_valid & torch.isfinite(depth)
     keep = valid.flatten(1).any(1)  # [S_tgt]
@@ -215,7 +240,38 @@ def score_prediction(
     )
     with contextlib.suppress(ValueError):  # too few neighbouring valid pixels: no smoothness entry
         metrics.update(compare_depth_gradients(aligned[keep], gt_depth[keep], valid[keep]))
+    if seen is not None:
+        metrics.update(_region_metrics(alignment.depth, gt_depth[keep], valid[keep], seen[keep]))
     return metrics, aligned.float(), scales
+
+
+def _region_metrics(
+    aligned: torch.Tensor, gt_depth: torch.Tensor, valid: torch.Tensor, seen: torch.Tensor
+) -> dict[str, float]:
+    """AbsRel / δ<1.25 pooled over the seen and the unseen valid pixels, and the unseen share.
+
+    Shapes:
+        aligned, gt_depth, valid, seen [S, H, W].
+    """
+    out = {UNSEEN_FRACTION: float((valid & ~seen).sum() / valid.sum().clamp_min(1))}
+    for region, abs_rel, delta1 in (
+        (seen, ABS_REL_SEEN, DELTA1_SEEN),
+        (~seen, ABS_REL_UNSEEN, DELTA1_UNSEEN),
+    ):
+        mask = valid & region
+        if int(mask.sum()) < MIN_REGION_PIXELS:
+            continue
+        pooled = depth_metrics(aligned.reshape(1, 1, -1), gt_depth.reshape(1, 1, -1), mask.reshape(1, 1, -1))
+        out[abs_rel], out[delta1] = float(pooled[ABS_REL][0]), float(pooled[DELTA1][0])
+    return out
+
+
+def target_pixels_seen(sample: Z3DSample) -> torch.Tensor:
+    """The valid target pixels whose surface some source view sees (dataset depth) ``[S_tgt, H, W]``."""
+    src, tgt = sample.sources, sample.targets
+    tgt_depth = torch.where(tgt.valid, tgt.depth, torch.zeros_like(tgt.depth))
+    src_depth = torch.where(src.valid, src.depth, torch.zeros_like(src.depth))
+    return seen_by_views(tgt_depth, tgt.K, tgt.cam_from_world, src_depth, src.K, src.cam_from_world)
 
 
 def _ground_truth(sample: Z3DSample, config: EvalConfig, pseudo_gt: Callable | None, scale: float):
@@ -357,11 +413,12 @@ def _run_sample(methods, sample, sid, bucket, index, *, config, pseudo_gt, handl
     scale = float(source_depth_scale(src0.depth[None], src0.valid[None])[0])
     gt = _ground_truth(sample, config, pseudo_gt, scale)
     tgt = sample.targets
+    seen = target_pixels_seen(sample)  # [S_tgt, H, W]
     new_rows, outputs = [], {}
     for method in methods:
         output = method.predict(sample, scale=scale, seed=config.seed + index)
         metrics, aligned, scales = score_prediction(
-            output.depth, gt[0], gt[1], tgt.K, tgt.cam_from_world, config=config
+            output.depth, gt[0], gt[1], tgt.K, tgt.cam_from_world, config=config, seen=seen
         )
         if output.observed is not None:
             metrics[HOLE_FRACTION] = float((~output.observed & gt[1]).sum() / gt[1].sum().clamp_min(1))

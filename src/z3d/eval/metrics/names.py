@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 __all__ = [
     "ABS_REL",
+    "ABS_REL_SEEN",
+    "ABS_REL_UNSEEN",
     "ACC_MEAN",
     "ACC_MEDIAN",
     "ALIGN_SCALE",
@@ -17,6 +19,8 @@ __all__ = [
     "COMP_MEAN",
     "COMP_MEDIAN",
     "DELTA1",
+    "DELTA1_SEEN",
+    "DELTA1_UNSEEN",
     "DELTA2",
     "DELTA3",
     "GRAD_MEAN",
@@ -32,6 +36,7 @@ __all__ = [
     "MetricInfo",
     "NUM_VALID",
     "RMSE",
+    "UNSEEN_FRACTION",
 ]
 
 # Depth (per target view, after alignment).
@@ -43,6 +48,13 @@ RMSE = "rmse"
 NUM_VALID = "num_valid"
 ALIGN_SCALE = "align_scale"
 ALIGN_SHIFT = "align_shift"
+
+# Depth on the target pixels the sources saw / did not see (GT visibility; pooled per sample).
+ABS_REL_SEEN = "abs_rel_seen"
+ABS_REL_UNSEEN = "abs_rel_unseen"
+DELTA1_SEEN = "delta1_seen"
+DELTA1_UNSEEN = "delta1_unseen"
+UNSEEN_FRACTION = "unseen_fraction"  # valid target pixels whose surface no source view sees
 
 # Point clouds (per scene).
 ACC_MEAN = "acc_mean"
@@ -85,6 +97,19 @@ METRIC_INFO: dict[str, MetricInfo] = {
     DELTA2: MetricInfo(label="δ<1.25² ↑", latex=r"$\delta<1.25^2$ $\uparrow$", higher_is_better=True),
     DELTA3: MetricInfo(label="δ<1.25³ ↑", latex=r"$\delta<1.25^3$ $\uparrow$", higher_is_better=True),
     RMSE: MetricInfo(label="RMSE ↓", latex=r"RMSE$\downarrow$", higher_is_better=False),
+    ABS_REL_SEEN: MetricInfo(
+        label="AbsRel seen ↓", latex=r"AbsRel$_\mathrm{seen}\downarrow$", higher_is_better=False
+    ),
+    ABS_REL_UNSEEN: MetricInfo(
+        label="AbsRel unseen ↓", latex=r"AbsRel$_\mathrm{unseen}\downarrow$", higher_is_better=False
+    ),
+    DELTA1_SEEN: MetricInfo(
+        label="δ<1.25 seen ↑", latex=r"$\delta_\mathrm{seen}<1.25$ $\uparrow$", higher_is_better=True
+    ),
+    DELTA1_UNSEEN: MetricInfo(
+        label="δ<1.25 unseen ↑", latex=r"$\delta_\mathrm{unseen}<1.25$ $\uparrow$", higher_is_better=True
+    ),
+    UNSEEN_FRACTION: MetricInfo(label="unseen", latex="unseen", higher_is_better=None),
     NUM_VALID: MetricInfo(label="#valid", latex=r"\#valid", higher_is_better=None),
     ALIGN_SCALE: MetricInfo(label="scale", latex="$s$", higher_is_better=None),
     ALIGN_SHIFT: MetricInfo(label="shift", latex="$t$", higher_is_better=None),
