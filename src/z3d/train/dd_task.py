@@ -182,19 +182,16 @@ class DDTask(FrozenBackboneTask):
         backbone, calibrate, device: see :class:`~z3d.train.frozen_backbone.FrozenBackboneTask`.
     """
 
-    def __init__(
-        self,
-        config: DDTrainConfig,
-        *,
-        backbone: nn.Module | None = None,
-        calibrate: bool = True,
-        device: torch.device | str | None = None,
-    ) -> None:
+    config: DDTrainConfig
+
+    def __init__(self, config: DDTrainConfig, **kwargs: Any) -> None:
+        super().__init__(config, **kwargs)
+        self._cache: dict[tuple, tuple[torch.Tensor, ...]] = {}  # 3DFM patches per sample
+
+    @staticmethod
+    def check_config(config: DDTrainConfig) -> None:
         if not config.data.root:
             raise ValueError("data.root: no dataset directory given (pass --data DIR)")
-        super().__init__(config.backbone, backbone=backbone, calibrate=calibrate, device=device)
-        self.config = config
-        self._cache: dict[tuple, tuple[torch.Tensor, ...]] = {}
 
     # -- TrainTask -------------------------------------------------------------------------
     def build_model(self) -> DDTrainModule:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import torch
 from torch import nn
@@ -75,31 +75,40 @@ def val_scene_dataset(config: TrainDataFields) -> Dataset | None:
 
 
 class FrozenBackboneTask:
-    """The frozen 3DFM and calibration device of a training task.
+    """The run config, frozen 3DFM and calibration device of a training task.
 
     Args:
-        backbone_dir: z3d directory of the 3DFM (``config.backbone``).
-        backbone: an already built 3DFM (tests); default: loaded from ``backbone_dir``.
+        config: the run's configuration; its ``backbone`` field is the 3DFM's z3d directory.
+        backbone: an already built 3DFM (tests); default: loaded from ``config.backbone``.
         calibrate: calibrate the standardiser in ``build_model`` (skip when resuming: the
             checkpoint restores the statistics).
         device: where calibration runs (default: the current CUDA device, else CPU).
+
+    Raises:
+        ValueError: no 3DFM, or :meth:`check_config` rejects the config.
     """
 
     def __init__(
         self,
-        backbone_dir: str | None,
+        config: Any,
         *,
-        backbone: nn.Module | None,
-        calibrate: bool,
-        device: torch.device | str | None,
+        backbone: nn.Module | None = None,
+        calibrate: bool = True,
+        device: torch.device | str | None = None,
     ) -> None:
-        if backbone is None and not backbone_dir:
+        self.check_config(config)
+        if backbone is None and not config.backbone:
             raise ValueError("backbone: no 3DFM directory given (pass --backbone DIR)")
-        self._backbone_dir = backbone_dir
+        self.config = config
+        self._backbone_dir = config.backbone
         self._backbone = backbone
         self._calibrate_enabled = calibrate
         self._device = None if device is None else torch.device(device)
         self._train_set: Dataset | None = None
+
+    @staticmethod
+    def check_config(config: Any) -> None:
+        """Reject a config the task cannot train from (a subclass's data requirements)."""
 
     @property
     def device(self) -> torch.device:

@@ -273,18 +273,12 @@ class Z3DTask(FrozenBackboneTask):
         backbone, calibrate, device: see :class:`~z3d.train.frozen_backbone.FrozenBackboneTask`.
     """
 
-    def __init__(
-        self,
-        config: Z3DTrainConfig,
-        *,
-        backbone: nn.Module | None = None,
-        calibrate: bool = True,
-        device: torch.device | str | None = None,
-    ) -> None:
+    config: Z3DTrainConfig
+
+    @staticmethod
+    def check_config(config: Z3DTrainConfig) -> None:
         if config.data.features is None and not config.data.root:
             raise ValueError("data.root: no dataset directory given (pass --data DIR, or data.features)")
-        super().__init__(config.backbone, backbone=backbone, calibrate=calibrate, device=device)
-        self.config = config
 
     # -- pieces ----------------------------------------------------------------------------
     def backbone_info(self) -> dict[str, Any]:
