@@ -61,13 +61,13 @@ step_z3d_s2() {
 
 # DD on the fly: the task keeps each sample's 3DFM depth patches in memory, so after the first
 # epoch a step costs only the denoiser. Stage 1 runs the preset's 4000 steps; stage 2's first
-# epoch (7559 samples, each encoded once) is the expensive part, so 2000 steps fit the budget.
+# epoch alone is 1890 steps of 4 samples (7559, each encoded once), so 1200 steps fit the budget.
 step_dd_s1() {
   train "$R/dd_s1" z3d train dd --data "$D" --backbone "$BB" --out "$R/dd_s1" --threads 1 --steps 4000
 }
 step_dd_s2() {
   train "$R/dd_s2" z3d train dd --preset dd_toy_2to4 --data "$D" --backbone "$BB" --init "$R/dd_s1/model" \
-    --out "$R/dd_s2" --threads 1 --steps 2000
+    --out "$R/dd_s2" --threads 1 --steps 1200
 }
 
 # LVSM does not use the 3DFM (it renders RGB; the 3DFM reads its output at evaluation).
