@@ -217,3 +217,59 @@ def test_preset_and_cli_overrides():
         apply_overrides(tree, ["train.steps"])
     with pytest.raises(ValueError, match="min_views"):
         resolve_run_config(preset, options={}, overrides=["task.min_views=5"])
+
+
+def test_checkpoint_export_equals_the_run_ending_there(world, tmp_path):
+    """`z3d train backbone-export` writes what the run exports at that step, and names bad input."""
+    from typer.testing import CliRunner
+
+    from z3d.backbones.checkpoint import read_state_dict
+    from z3d.cli.train import RUN_CONFIG_NAME, app
+    from z3d.utils.config import config_to_dict
+
+    task = _tiny_task(world)
+    cfg = TrainConfig(
+        steps=4, batch_size=2, optim=OptimConfig(lr=2e-3, warmup_frac=0.0, constant_until_frac=1.0),
+        ema_decay=0.5, mixed_precision="no", log_every=2, val_every=0, ckpt_every=2, keep_checkpoints=2, seed=0,
+    )  # fmt: skip
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / RUN_CONFIG_NAME).write_text(
+        json.dumps({"train": config_to_dict(cfg), "task": config_to_dict(task.config)})
+    )
+    (run / "checkpoints").mkdir()
+    (run / "checkpoints" / "step_00000009.tmp").mkdir()  # a torn save is never picked
+    # The same run stopped after 2 steps (its own export) vs the 4-step run's step-2 checkpoint.
+    short = train(
+        _tiny_task(world), replace(cfg, steps=2, ckpt_every=0), out_dir=tmp_path / "short", cpu=True
+    )
+    train(task, cfg, out_dir=run, cpu=True)
+    result = CliRunner().invoke(
+        app, ["backbone-export", "--run", str(run), "--step", "2", "--out", str(tmp_path / "e2")]
+    )
+    assert result.exit_code == 0, result.output
+    exported, expected = (
+        read_state_dict(tmp_path / "e2" / "model.safetensors"),
+        read_state_dict(short.model_dir / "model.safetensors"),
+    )
+    assert exported.keys() == expected.keys()
+    for key in expected:
+        torch.testing.assert_close(exported[key], expected[key], msg=key)
+    final = read_state_dict(run / "model" / "model.safetensors")
+    assert any(not torch.equal(final[k], exported[k]) for k in final)  # steps 3-4 moved the weights
+    latest = CliRunner().invoke(app, ["backbone-export", "--run", str(run), "--out", str(tmp_path / "e")])
+    assert (
+        latest.exit_code == 0 and "step_00000002" in latest.output
+    )  # step 4 is the export, not a checkpoint
+    missing = CliRunner().invoke(
+        app, ["backbone-export", "--run", str(run), "--step", "3", "--out", str(tmp_path / "x")]
+    )
+    assert (
+        missing.exit_code == 2
+        and "no checkpoint at step 3" in missing.output
+        and not (tmp_path / "x").exists()
+    )
+    no_run = CliRunner().invoke(
+        app, ["backbone-export", "--run", str(tmp_path / "nope"), "--out", str(tmp_path / "y")]
+    )
+    assert no_run.exit_code == 2 and "run_config.json" in no_run.output

@@ -141,3 +141,31 @@ def backbone(
         raise typer.Exit(2) from None
     last = f"{result.history[-1][1]:.4f}" if result.history else "n/a"
     typer.echo(f"trained {train_cfg.steps} steps (last loss {last}); model: {result.model_dir}")
+
+
+@app.command("backbone-export")
+def backbone_export(
+    run: Path = typer.Option(..., "--run", help="a `z3d train backbone` run directory"),
+    out: Path = typer.Option(..., "--out", help="model directory to write (config.json + model.safetensors)"),
+    step: int | None = typer.Option(None, "--step", min=1, help="checkpoint step (default: the latest)"),
+) -> None:
+    """Export the EMA weights of a backbone run's checkpoint, as the run would at that step."""
+    from z3d.train.backbone_task import BackboneTask, BackboneTaskConfig
+    from z3d.train.loop import TrainConfig, checkpoint_dir, export_checkpoint
+    from z3d.utils.config import config_from_dict
+    from z3d.utils.io import read_json_object
+
+    try:
+        tree = read_json_object(run / RUN_CONFIG_NAME)
+        if not {"train", "task"} <= set(tree):
+            raise ValueError(
+                f"{run / RUN_CONFIG_NAME}: expected 'train' and 'task' sections, got {sorted(tree)}"
+            )
+        train_cfg = config_from_dict(TrainConfig, tree["train"], where=f"{run / RUN_CONFIG_NAME}: train")
+        task_cfg = config_from_dict(BackboneTaskConfig, tree["task"], where=f"{run / RUN_CONFIG_NAME}: task")
+        ckpt = checkpoint_dir(run, step)
+        export_checkpoint(BackboneTask(task_cfg), train_cfg, ckpt, out)
+    except (ValueError, FileNotFoundError) as err:
+        typer.echo(f"z3d train backbone-export: {err}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(f"exported the EMA weights of {ckpt} to {out}")

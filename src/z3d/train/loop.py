@@ -134,7 +134,8 @@ def _loader(
 
 
 def _latest_checkpoint(out_dir: Path) -> Path | None:
-    ckpts = sorted((out_dir / "checkpoints").glob("step_*"))
+    # step_<8 digits> only: a "step_N.tmp" left by a crash mid-save is never resumed from
+    ckpts = sorted((out_dir / "checkpoints").glob("step_????????"))
     return ckpts[-1] if ckpts else None
 
 
@@ -263,6 +264,48 @@ def train(
         writer.close()
     acc.wait_for_everyone()
     return TrainResult(out_dir=out_dir, model_dir=model_dir, history=list(history))
+
+
+def checkpoint_dir(out_dir: str | Path, step: int | None = None) -> Path:
+    """A run's checkpoint directory: ``step_<step>``, or the latest when ``step`` is None.
+
+    Raises:
+        FileNotFoundError: no such checkpoint (naming the run and what it has).
+    """
+    out_dir = Path(out_dir)
+    if step is None:
+        latest = _latest_checkpoint(out_dir)
+        if latest is None:
+            raise FileNotFoundError(f"{out_dir / 'checkpoints'}: no checkpoint in this run")
+        return latest
+    found = sorted((out_dir / "checkpoints").glob("step_????????"))
+    path = out_dir / "checkpoints" / f"step_{step:08d}"
+    if not path.is_dir():
+        have = [int(p.name.split("_")[1]) for p in found]
+        raise FileNotFoundError(f"{path}: no checkpoint at step {step} (the run has steps {have})")
+    return path
+
+
+def export_checkpoint(
+    task: TrainTask, config: TrainConfig, checkpoint: str | Path, directory: str | Path
+) -> Path:
+    """Export the EMA weights a checkpoint holds, as the loop exports its final ones.
+
+    The checkpoint is restored through the same accelerate state as ``--resume`` (model,
+    optimiser, schedule, EMA), so the export equals what the run would have written had it
+    ended at that step, before any later update. Runs on the CPU.
+    """
+    acc = build_accelerator(config, cpu=True)
+    model = task.build_model()
+    optimizer, scheduler = build_optimizer(model, config.optim, total_steps=config.steps)
+    model, optimizer = acc.prepare(model, optimizer)
+    ema = EMA(acc.unwrap_model(model), decay=config.ema_decay)
+    acc.register_for_checkpointing(scheduler, ema)
+    acc.load_state(str(checkpoint))
+    final = copy.deepcopy(acc.unwrap_model(model)).float()
+    ema.copy_to(final)
+    task.export(final.eval(), Path(directory))
+    return Path(directory)
 
 
 @torch.no_grad()
