@@ -119,7 +119,7 @@ def dense_matmul_gflops(
         a @ b
     _sync(device)
     reps, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
+    while reps == 0 or time.perf_counter() - start < seconds:  # at least one round, even if descheduled
         for _ in range(10 if device.type == "cuda" else 1):  # keep a GPU queue busy between syncs
             a @ b
             reps += 1
