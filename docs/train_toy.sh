@@ -47,11 +47,13 @@ features() { # SETTING SPLIT
 step_features_1to1() { features 1to1 train && features 1to1 test; }
 step_features_2to4() { features 2to4 train && features 2to4 test; }
 
-# Z3D from the feature caches (the same samples as on the fly, each encoded once).
+# Z3D from the feature caches (the same samples as on the fly, each encoded once). A cached
+# 1->1 step of batch 16 is 0.76 s here (on the fly 1.4 s), so with the cache's ~6 minutes
+# 3000 steps fit the 45-minute budget (the preset's 4000 do not).
 step_z3d_s1() {
   train "$R/z3d_s1" z3d train z3d --config toy --stage 1 --backbone "$BB" --data "$D" \
     --features "$C/toy_1to1_train" --out "$R/z3d_s1" --threads 1 \
-    --set data.val_features="$C/toy_1to1_test" --set train.seed=0
+    --set data.val_features="$C/toy_1to1_test" --set train.seed=0 --set train.steps=3000
 }
 step_z3d_s2() {
   train "$R/z3d_s2" z3d train z3d --config toy --stage 2 --backbone "$BB" --data "$D" --init "$R/z3d_s1/model" \
