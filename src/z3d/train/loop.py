@@ -158,6 +158,16 @@ def _mean_across(acc, value: torch.Tensor) -> float:
     return acc.gather(value.detach().float().reshape(1)).mean().item()
 
 
+def _prepare(task: TrainTask, config: TrainConfig, acc):
+    """The model, optimiser, schedule and EMA of a run, registered so a checkpoint restores all four."""
+    model = task.build_model()
+    optimizer, scheduler = build_optimizer(model, config.optim, total_steps=config.steps)
+    model, optimizer = acc.prepare(model, optimizer)
+    ema = EMA(acc.unwrap_model(model), decay=config.ema_decay)
+    acc.register_for_checkpointing(scheduler, ema)
+    return model, optimizer, scheduler, ema
+
+
 def train(
     task: TrainTask,
     config: TrainConfig,
@@ -172,11 +182,7 @@ def train(
 
     out_dir = Path(out_dir)
     acc = build_accelerator(config, cpu=cpu)
-    model = task.build_model()
-    optimizer, scheduler = build_optimizer(model, config.optim, total_steps=config.steps)
-    model, optimizer = acc.prepare(model, optimizer)
-    ema = EMA(acc.unwrap_model(model), decay=config.ema_decay)
-    acc.register_for_checkpointing(scheduler, ema)
+    model, optimizer, scheduler, ema = _prepare(task, config, acc)
     step, history_path = 0, out_dir / "history.jsonl"
     if resume and (ckpt := _latest_checkpoint(out_dir)) is not None:
         acc.load_state(str(ckpt))
@@ -296,11 +302,7 @@ def export_checkpoint(
     ended at that step, before any later update. Runs on the CPU.
     """
     acc = build_accelerator(config, cpu=True)
-    model = task.build_model()
-    optimizer, scheduler = build_optimizer(model, config.optim, total_steps=config.steps)
-    model, optimizer = acc.prepare(model, optimizer)
-    ema = EMA(acc.unwrap_model(model), decay=config.ema_decay)
-    acc.register_for_checkpointing(scheduler, ema)
+    model, _, _, ema = _prepare(task, config, acc)
     acc.load_state(str(checkpoint))
     final = copy.deepcopy(acc.unwrap_model(model)).float()
     ema.copy_to(final)
