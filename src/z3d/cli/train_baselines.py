@@ -76,10 +76,11 @@ def build_run_config(
 
 def prepare_run(config: Any, *, out: Path, resume: bool) -> bool:
     """Check (on ``--resume``) and write ``OUT/run_config.json``; returns whether a checkpoint exists."""
+    from z3d.train.loop import list_checkpoints
     from z3d.utils.config import load_config, save_config
 
     config_path = out / RUN_CONFIG_NAME
-    has_checkpoint = resume and any((out / "checkpoints").glob("step_????????"))
+    has_checkpoint = resume and bool(list_checkpoints(out))
     if resume and config_path.is_file() and load_config(type(config), config_path) != config:
         raise ValueError(f"{config_path}: --resume with a different configuration than the run's own")
     if int(os.environ.get("RANK", "0")) == 0:

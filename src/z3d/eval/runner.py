@@ -182,16 +182,24 @@ def _selected(dataset: SceneDataset, config: EvalConfig) -> list[int]:
     return picked if config.max_per_bucket is None else picked[: config.max_per_bucket]
 
 
-def iter_samples(root: str | Path, config: EvalConfig) -> Iterator[tuple[str, Z3DSample]]:
-    """``(bucket, sample)`` of every evaluated sequence, in a fixed order."""
-    for bucket, dataset, indices in _plan(root, config):
+def _plan_samples(plan: list[tuple[str, SceneDataset, list[int]]]) -> Iterator[tuple[str, Z3DSample]]:
+    for bucket, dataset, indices in plan:
         for index in indices:
             yield bucket, dataset[index]
 
 
+def _plan_size(plan: list[tuple[str, SceneDataset, list[int]]]) -> int:
+    return sum(len(indices) for _, _, indices in plan)
+
+
+def iter_samples(root: str | Path, config: EvalConfig) -> Iterator[tuple[str, Z3DSample]]:
+    """``(bucket, sample)`` of every evaluated sequence, in a fixed order."""
+    yield from _plan_samples(_plan(root, config))
+
+
 def count_samples(root: str | Path, config: EvalConfig) -> int:
     """How many samples :func:`iter_samples` yields."""
-    return sum(len(indices) for _, _, indices in _plan(root, config))
+    return _plan_size(_plan(root, config))
 
 
 # -- scoring ---------------------------------------------------------------------------------
@@ -381,7 +389,7 @@ def evaluate(
     _rewrite(path, rows)  # drops a torn last line before appending
     done = {(r["sample_id"], r["method"]) for r in rows}
     plan = _plan(root, config)
-    total = sum(len(indices) for _, _, indices in plan)
+    total = _plan_size(plan)
     if total == 0:
         raise ValueError(
             f"{Path(root) / config.split}: no mined {config.protocol} sequences in buckets {config.buckets} "
@@ -389,8 +397,7 @@ def evaluate(
         )
     saved: dict[str, int] = {}
     with open(path, "a") as handle:
-        samples = ((bucket, dataset[index]) for bucket, dataset, indices in plan for index in indices)
-        for i, (bucket, sample) in enumerate(samples):
+        for i, (bucket, sample) in enumerate(_plan_samples(plan)):
             sid = sample_id(sample.meta)
             todo = [m for m in methods if (sid, m.name) not in done]
             keep_record = saved.get(bucket, 0) < config.save_predictions

@@ -35,8 +35,7 @@ from z3d.baselines.depth_diffusion import (
 )
 from z3d.data.sample import Z3DSample, collate
 from z3d.model import relative_pose12, source_depth_scale
-from z3d.train.frozen_backbone import FrozenBackboneTask, val_scene_dataset
-from z3d.train.frozen_backbone import scene_dataset as build_scene_dataset
+from z3d.train.frozen_backbone import FrozenBackboneTask, Outside, scene_dataset, val_scene_dataset
 from z3d.train.loop import TrainConfig, unwrap_model
 from z3d.train.sampler import sample_generator
 from z3d.utils.io import resolve_model_dir
@@ -50,10 +49,8 @@ __all__ = [
     "DDTask",
     "DDTrainConfig",
     "DDTrainModule",
-    "build_scene_dataset",
     "dd_toy",
     "dd_toy_2to4",
-    "val_scene_dataset",
 ]
 
 
@@ -129,16 +126,6 @@ class DDTrainConfig:
 
 
 # -- the trained module ----------------------------------------------------------------------
-class _Outside:
-    """Holds a module outside its owner's module tree: not in ``state_dict``, not deep-copied."""
-
-    def __init__(self, module: nn.Module) -> None:
-        self.module = module
-
-    def __deepcopy__(self, memo: dict) -> _Outside:
-        return self
-
-
 class DDTrainModule(nn.Module):
     """The trainable part of a :class:`DepthDiffusionModel` (denoiser + standardiser).
 
@@ -150,7 +137,7 @@ class DDTrainModule(nn.Module):
         super().__init__()
         self.denoiser = model.denoiser
         self.standardizer = model.standardizer
-        self._outside = _Outside(model)
+        self._outside = Outside(model)
 
     @property
     def dd(self) -> DepthDiffusionModel:
@@ -207,7 +194,7 @@ class DDTask(FrozenBackboneTask):
 
     def train_dataset(self) -> Dataset:
         if self._train_set is None:
-            self._train_set = build_scene_dataset(self.config.data, self.config.data.split)
+            self._train_set = scene_dataset(self.config.data, self.config.data.split)
         return self._train_set
 
     def val_dataset(self) -> Dataset | None:

@@ -20,7 +20,14 @@ from torch.utils.data import Dataset
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FrozenBackboneTask", "SceneDataFields", "TrainDataFields", "scene_dataset", "val_scene_dataset"]
+__all__ = [
+    "FrozenBackboneTask",
+    "Outside",
+    "SceneDataFields",
+    "TrainDataFields",
+    "scene_dataset",
+    "val_scene_dataset",
+]
 
 
 class SceneDataFields(Protocol):
@@ -74,6 +81,21 @@ def val_scene_dataset(config: TrainDataFields) -> Dataset | None:
         return None
 
 
+class Outside:
+    """Holds a module outside its owner's module tree: not in ``state_dict``, not deep-copied.
+
+    A trained module reaches the frozen 3DFM through one of these, so the 3DFM never enters
+    checkpoints, EMA copies or DDP's parameter sync, and the loop's deep copy for export does
+    not duplicate a 1 B-parameter backbone.
+    """
+
+    def __init__(self, module: nn.Module) -> None:
+        self.module = module
+
+    def __deepcopy__(self, memo: dict) -> Outside:
+        return self
+
+
 class FrozenBackboneTask:
     """The run config, frozen 3DFM and calibration device of a training task.
 
@@ -100,7 +122,6 @@ class FrozenBackboneTask:
         if backbone is None and not config.backbone:
             raise ValueError("backbone: no 3DFM directory given (pass --backbone DIR)")
         self.config = config
-        self._backbone_dir = config.backbone
         self._backbone = backbone
         self._calibrate_enabled = calibrate
         self._device = None if device is None else torch.device(device)
@@ -121,5 +142,5 @@ class FrozenBackboneTask:
         if self._backbone is None:
             from z3d.backbones.checkpoint import load_backbone
 
-            self._backbone = load_backbone(self._backbone_dir).eval().requires_grad_(False)
+            self._backbone = load_backbone(self.config.backbone).eval().requires_grad_(False)
         return self._backbone

@@ -133,9 +133,16 @@ def _loader(
     )
 
 
+def list_checkpoints(out_dir: str | Path) -> list[Path]:
+    """A run's complete checkpoints, oldest first.
+
+    ``step_<8 digits>`` only: a ``step_N.tmp`` left by a crash mid-save is never listed.
+    """
+    return sorted((Path(out_dir) / "checkpoints").glob("step_????????"))
+
+
 def _latest_checkpoint(out_dir: Path) -> Path | None:
-    # step_<8 digits> only: a "step_N.tmp" left by a crash mid-save is never resumed from
-    ckpts = sorted((out_dir / "checkpoints").glob("step_????????"))
+    ckpts = list_checkpoints(out_dir)
     return ckpts[-1] if ckpts else None
 
 
@@ -149,7 +156,7 @@ def _save_checkpoint(acc, out_dir: Path, step: int, keep: int) -> None:
     acc.wait_for_everyone()
     if acc.is_main_process:
         os.replace(tmp, final)  # a checkpoint directory exists only once complete
-        for old in sorted((out_dir / "checkpoints").glob("step_????????"))[:-keep]:
+        for old in list_checkpoints(out_dir)[:-keep]:
             shutil.rmtree(old, ignore_errors=True)
     acc.wait_for_everyone()
 
@@ -284,10 +291,9 @@ def checkpoint_dir(out_dir: str | Path, step: int | None = None) -> Path:
         if latest is None:
             raise FileNotFoundError(f"{out_dir / 'checkpoints'}: no checkpoint in this run")
         return latest
-    found = sorted((out_dir / "checkpoints").glob("step_????????"))
     path = out_dir / "checkpoints" / f"step_{step:08d}"
     if not path.is_dir():
-        have = [int(p.name.split("_")[1]) for p in found]
+        have = [int(p.name.split("_")[1]) for p in list_checkpoints(out_dir)]
         raise FileNotFoundError(f"{path}: no checkpoint at step {step} (the run has steps {have})")
     return path
 

@@ -22,12 +22,8 @@ from torch.utils.data import Dataset
 from z3d.baselines.lvsm import LVSM, LVSMConfig, LVSMLossConfig, load_lvsm, lvsm_loss, save_lvsm
 from z3d.data.sample import Z3DSample
 from z3d.model import source_depth_scale
-from z3d.train.dd_task import (
-    BaselineDataConfig,
-    build_scene_dataset,
-    collate_positioned,
-    val_scene_dataset,
-)
+from z3d.train.dd_task import BaselineDataConfig, collate_positioned
+from z3d.train.frozen_backbone import scene_dataset, val_scene_dataset
 from z3d.train.loop import TrainConfig, unwrap_model
 from z3d.train.optim import OptimConfig
 from z3d.train.sampler import sample_generator
@@ -86,7 +82,7 @@ class LVSMTask:
             return LVSM(self.config.model)
 
     def train_dataset(self) -> Dataset:
-        return build_scene_dataset(self.config.data, self.config.data.split)
+        return scene_dataset(self.config.data, self.config.data.split)
 
     def val_dataset(self) -> Dataset | None:
         return val_scene_dataset(self.config.data)

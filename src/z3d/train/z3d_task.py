@@ -33,8 +33,8 @@ from torch.utils.data import Dataset
 from z3d.diffusion.dit import dit_tiny, dit_vggt_1b
 from z3d.model import Z3DConfig, Z3DModel, relative_pose12
 from z3d.train.features import CachedFeatures, FeatureCache, encode_features, source0_depth_scale
-from z3d.train.frozen_backbone import FrozenBackboneTask, scene_dataset, val_scene_dataset
-from z3d.train.loop import TrainConfig, TrainResult, train, unwrap_model
+from z3d.train.frozen_backbone import FrozenBackboneTask, Outside, scene_dataset, val_scene_dataset
+from z3d.train.loop import TrainConfig, TrainResult, list_checkpoints, train, unwrap_model
 from z3d.train.optim import OptimConfig
 from z3d.train.sampler import sample_generator
 from z3d.utils.config import config_to_dict
@@ -192,20 +192,6 @@ Z3D_PRESETS = {
 
 
 # -- the trained module ----------------------------------------------------------------------
-class _Outside:
-    """Holds a module outside its owner's module tree: not in ``state_dict``, not deep-copied.
-
-    The frozen 3DFM must not enter checkpoints, EMA copies or DDP's parameter sync; the loop
-    deep-copies the trained module for export, which must not duplicate a 1 B-parameter backbone.
-    """
-
-    def __init__(self, module: Z3DModel) -> None:
-        self.module = module
-
-    def __deepcopy__(self, memo: dict) -> _Outside:
-        return self
-
-
 @dataclass(frozen=True, kw_only=True)
 class Z3DBatch:
     """A training batch: images (on-the-fly features) or cached tokens, plus cameras and scale.
@@ -237,7 +223,7 @@ class Z3DTrainModule(nn.Module):
         super().__init__()
         self.denoiser = model.denoiser
         self.standardizer = model.standardizer
-        self._outside = _Outside(model)
+        self._outside = Outside(model)
 
     @property
     def z3d(self) -> Z3DModel:
@@ -470,7 +456,7 @@ def run_z3d_training(
     world_size = int(os.environ.get("WORLD_SIZE", "1"))
     train_config = resolve_train_config(config, num_processes=world_size)
     config_path = out_dir / RUN_CONFIG_NAME
-    has_checkpoint = resume and any((out_dir / "checkpoints").glob("step_????????"))
+    has_checkpoint = resume and bool(list_checkpoints(out_dir))
     if resume and config_path.is_file():
         previous = load_config(Z3DTrainConfig, config_path)
         if previous != config:
