@@ -87,6 +87,9 @@ def test_resume_and_determinism(eval_world, methods_1to1, tmp_path):
     other = evaluate(methods, eval_world, tmp_path / "c", config=_config(seed=5), backbone=backbone)
     z3d = [(r[ABS_REL], o[ABS_REL]) for r, o in zip(first, other) if r["method"] == Z3D]
     assert any(a != b for a, b in z3d)
+    # A subset of the samples (one bucket) reproduces the full run's rows for them.
+    low = evaluate(methods, eval_world, tmp_path / "d", config=_config(buckets=("low",)), backbone=backbone)
+    assert low and low == [r for r in first if r["bucket"] == "low"]
 
 
 def test_pseudo_gt_skips_the_oracle(eval_world, methods_1to1, tmp_path):

@@ -67,7 +67,9 @@ def run(
     max_per_bucket: int | None = typer.Option(
         None, "--max-per-bucket", min=1, help="first N sequences per bucket"
     ),
-    seed: int = typer.Option(0, "--seed", help="noise seed (sample i uses seed + i)"),
+    seed: int = typer.Option(
+        0, "--seed", help="noise seed (each sample's is a function of it and the sample id)"
+    ),
     save_predictions: int = typer.Option(
         4, "--save-predictions", min=0, help="records per bucket for figures"
     ),

@@ -34,6 +34,7 @@ import contextlib
 import json
 import logging
 import os
+import zlib
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -78,6 +79,7 @@ __all__ = [
     "iter_samples",
     "read_results",
     "sample_id",
+    "sample_seed",
     "score_prediction",
 ]
 
@@ -102,7 +104,9 @@ class EvalConfig:
             first ones in mined order.
         max_per_bucket: then at most this many per bucket (None: all), taken in order.
         resolution: ``(H, W)`` the views are resized to (None: as stored).
-        seed: noise seed; sample ``i`` of the run uses ``seed + i`` for every method.
+        seed: noise seed; every method draws sample ``sid``'s noise from :func:`sample_seed`
+            ``(seed, sid)``, so a subset of the samples (fewer buckets, a lower cap)
+            reproduces the full run's numbers for them.
         save_predictions: records written per bucket for the figures.
         alignment: the per-view depth alignment (DECISIONS §13).
         pointcloud: the point-cloud protocol (DECISIONS §14); the runner queries at most
@@ -142,6 +146,11 @@ def sample_id(meta: dict[str, Any]) -> str:
     src = "-".join(str(i) for i in meta["source_idx"])
     tgt = "-".join(str(i) for i in meta["target_idx"])
     return f"{meta['split']}_{meta['scene']}_{meta['bucket']}_s{src}_t{tgt}"
+
+
+def sample_seed(seed: int, sid: str) -> int:
+    """The noise seed of sample ``sid`` in a run seeded ``seed``: a function of the two alone."""
+    return (seed + zlib.crc32(sid.encode())) % (1 << 31)
 
 
 def _plan(root: str | Path, config: EvalConfig) -> list[tuple[str, SceneDataset, list[int]]]:
@@ -400,7 +409,7 @@ def evaluate(
             if todo or (keep_record and not record_path.exists()):
                 rows += _run_sample(
                     methods if keep_record and not record_path.exists() else todo,
-                    sample, sid, bucket, i, config=config, pseudo_gt=pseudo_gt, handle=handle,
+                    sample, sid, bucket, config=config, pseudo_gt=pseudo_gt, handle=handle,
                     done=done, record_path=record_path if keep_record else None,
                 )  # fmt: skip
             if progress is not None:
@@ -408,7 +417,7 @@ def evaluate(
     return rows
 
 
-def _run_sample(methods, sample, sid, bucket, index, *, config, pseudo_gt, handle, done, record_path):
+def _run_sample(methods, sample, sid, bucket, *, config, pseudo_gt, handle, done, record_path):
     src0 = sample.sources
     scale = float(source_depth_scale(src0.depth[None], src0.valid[None])[0])
     gt = _ground_truth(sample, config, pseudo_gt, scale)
@@ -416,7 +425,7 @@ def _run_sample(methods, sample, sid, bucket, index, *, config, pseudo_gt, handl
     seen = target_pixels_seen(sample)  # [S_tgt, H, W]
     new_rows, outputs = [], {}
     for method in methods:
-        output = method.predict(sample, scale=scale, seed=config.seed + index)
+        output = method.predict(sample, scale=scale, seed=sample_seed(config.seed, sid))
         metrics, aligned, scales = score_prediction(
             output.depth, gt[0], gt[1], tgt.K, tgt.cam_from_world, config=config, seen=seen
         )
@@ -436,7 +445,7 @@ def _run_sample(methods, sample, sid, bucket, index, *, config, pseudo_gt, handl
             "gt": config.gt,
             "source_idx": list(sample.meta["source_idx"]),
             "target_idx": list(sample.meta["target_idx"]),
-            "seed": config.seed + index,
+            "seed": sample_seed(config.seed, sid),
             **metrics,
         }
         _append(handle, row)
