@@ -4,7 +4,8 @@
 #   BB=/work/data/checkpoints/backbone_toy D=/work/data/toy112 R=/work/data/runs C=/work/data/cache \
 #       bash docs/train_toy.sh [STEP ...]
 #
-# STEP: features_1to1 z3d_s1 features_2to4 z3d_s2 dd_s1 dd_s2 lvsm (default: all, in that order).
+# STEP: features_1to1 z3d_s1 z3d_s2 dd_s1 dd_s2 lvsm (default: all, in that order); features_2to4
+# caches the 2->4 samples too, for longer stage-2 runs (--features, as in z3d_s1).
 # Re-runnable: a finished run (OUT/model/config.json) is skipped, a begun one resumes from its last
 # checkpoint, a finished feature cache is kept. Each step's wall time goes to $R/train_toy.log.
 set -euo pipefail
@@ -55,21 +56,23 @@ step_z3d_s1() {
     --features "$C/toy_1to1_train" --out "$R/z3d_s1" --threads 1 \
     --set data.val_features="$C/toy_1to1_test" --set train.seed=0 --set train.steps=3000
 }
+# Stage 2 on the fly: 1200 steps of batch 4 are 4800 samples, fewer than one epoch of the 7559
+# 2->4 train samples, so a cache (~25 min to encode every sample's 6 views) would cost more than
+# it saves. 1.2 s a step here.
 step_z3d_s2() {
   train "$R/z3d_s2" z3d train z3d --config toy --stage 2 --backbone "$BB" --data "$D" --init "$R/z3d_s1/model" \
-    --features "$C/toy_2to4_train" --out "$R/z3d_s2" --threads 1 \
-    --set data.val_features="$C/toy_2to4_test" --set train.seed=0
+    --out "$R/z3d_s2" --threads 1 --set train.seed=0 --set train.steps=1200
 }
 
 # DD on the fly: the task keeps each sample's 3DFM depth patches in memory, so after the first
-# epoch a step costs only the denoiser. Stage 1 runs the preset's 4000 steps; stage 2's first
-# epoch alone is 1890 steps of 4 samples (7559, each encoded once), so 1200 steps fit the budget.
+# epoch a step costs only the denoiser. Stage 1: 2000 steps (~28 min); stage 2's first epoch is
+# 1890 steps of 4 samples, each encoded once (~1.6 s a step), so 600 steps (~16 min) fit.
 step_dd_s1() {
-  train "$R/dd_s1" z3d train dd --data "$D" --backbone "$BB" --out "$R/dd_s1" --threads 1 --steps 4000
+  train "$R/dd_s1" z3d train dd --data "$D" --backbone "$BB" --out "$R/dd_s1" --threads 1 --steps 2000
 }
 step_dd_s2() {
   train "$R/dd_s2" z3d train dd --preset dd_toy_2to4 --data "$D" --backbone "$BB" --init "$R/dd_s1/model" \
-    --out "$R/dd_s2" --threads 1 --steps 1200
+    --out "$R/dd_s2" --threads 1 --steps 600
 }
 
 # LVSM does not use the 3DFM (it renders RGB; the 3DFM reads its output at evaluation).
@@ -78,7 +81,7 @@ step_lvsm() {
 }
 
 steps=("$@")
-[[ ${#steps[@]} -eq 0 ]] && steps=(features_1to1 z3d_s1 features_2to4 z3d_s2 dd_s1 dd_s2 lvsm)
+[[ ${#steps[@]} -eq 0 ]] && steps=(features_1to1 z3d_s1 z3d_s2 dd_s1 dd_s2 lvsm)
 for s in "${steps[@]}"; do
   declare -F "step_$s" >/dev/null || { echo "train_toy.sh: unknown step '$s'" >&2; exit 2; }
   "step_$s"

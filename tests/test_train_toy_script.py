@@ -44,7 +44,7 @@ def test_fresh_begun_and_finished_runs(env: dict[str, str]) -> None:
     assert result.returncode == 0, result.stderr
     assert len(calls) == 2 and calls[0].startswith("train z3d --config toy --stage 1")
     assert "--features" in calls[0] and "--resume" not in calls[0]
-    assert calls[1].startswith("train dd") and "--steps 4000" in calls[1]
+    assert calls[1].startswith("train dd") and "--steps 2000" in calls[1]
     assert "done z3d_s1" in (runs / "train_toy.log").read_text()
 
     (runs / "z3d_s1" / "checkpoints" / "step_00000500").mkdir(parents=True)  # begun
@@ -64,6 +64,14 @@ def test_finished_feature_cache_is_kept(env: dict[str, str]) -> None:
     result, calls = _run(env, "features_1to1")
     assert result.returncode == 0, result.stderr
     assert len(calls) == 1 and "--split test" in calls[0] and "--setting 1to1" in calls[0]
+
+
+def test_stage_two_runs_on_the_fly_from_stage_one(env: dict[str, str]) -> None:
+    result, calls = _run(env, "z3d_s2", "dd_s2")
+    assert result.returncode == 0, result.stderr
+    z3d, dd = calls
+    assert "--stage 2" in z3d and "--features" not in z3d and f"--init {env['R']}/z3d_s1/model" in z3d
+    assert "--preset dd_toy_2to4" in dd and f"--init {env['R']}/dd_s1/model" in dd
 
 
 def test_unknown_step_is_an_error(env: dict[str, str]) -> None:
