@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
+import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -15,16 +15,24 @@ CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
 
 
+def _unique_sibling(path: Path) -> Path:
+    """A name beside ``path`` that nothing else uses (hidden, ``.tmp``)."""
+    return path.with_name(f".{path.name}.{uuid.uuid4().hex[:12]}.tmp")
+
+
 @contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; rename it onto ``path`` only on success."""
+    """Yield a temporary path beside ``path``; rename it onto ``path`` only on success.
+
+    The temporary file is not created here: the writer creates it, so it gets the usual
+    permissions (the umask's), not the owner-only ones of ``tempfile.mkstemp``.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
+    tmp_path = _unique_sibling(path)
     try:
         yield tmp_path
+        tmp_path.touch()  # a writer that wrote nothing leaves an empty file, as before
         os.replace(tmp_path, path)
     finally:
         if tmp_path.exists():
@@ -39,7 +47,8 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    tmp = _unique_sibling(path)
+    tmp.mkdir()  # the umask's permissions, not mkdtemp's owner-only ones
     try:
         yield tmp
         if path.exists():
