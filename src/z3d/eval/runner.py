@@ -430,9 +430,10 @@ def _run_sample(methods, sample, sid, bucket, *, config, pseudo_gt, handle, done
     gt = _ground_truth(sample, config, pseudo_gt, scale)
     tgt = sample.targets
     seen = target_pixels_seen(sample)  # [S_tgt, H, W]
+    seed = sample_seed(config.seed, sid)
     new_rows, outputs = [], {}
     for method in methods:
-        output = method.predict(sample, scale=scale, seed=sample_seed(config.seed, sid))
+        output = method.predict(sample, scale=scale, seed=seed)
         metrics, aligned, scales = score_prediction(
             output.depth, gt[0], gt[1], tgt.K, tgt.cam_from_world, config=config, seen=seen
         )
@@ -452,7 +453,7 @@ def _run_sample(methods, sample, sid, bucket, *, config, pseudo_gt, handle, done
             "gt": config.gt,
             "source_idx": list(sample.meta["source_idx"]),
             "target_idx": list(sample.meta["target_idx"]),
-            "seed": sample_seed(config.seed, sid),
+            "seed": seed,
             **metrics,
         }
         _append(handle, row)

@@ -175,6 +175,13 @@ def _prepare(task: TrainTask, config: TrainConfig, acc):
     return model, optimizer, scheduler, ema
 
 
+def _export_ema(task: TrainTask, acc, model: nn.Module, ema: EMA, directory: Path) -> None:
+    """Export an fp32 copy of the model holding the EMA weights (the training model is untouched)."""
+    final = copy.deepcopy(acc.unwrap_model(model)).float()
+    ema.copy_to(final)
+    task.export(final.eval(), directory)
+
+
 def train(
     task: TrainTask,
     config: TrainConfig,
@@ -271,9 +278,7 @@ def train(
                 _save_checkpoint(acc, out_dir, step, config.keep_checkpoints)
     model_dir = out_dir / "model"
     if acc.is_main_process:
-        final = copy.deepcopy(acc.unwrap_model(model)).float()
-        ema.copy_to(final)
-        task.export(final.eval(), model_dir)
+        _export_ema(task, acc, model, ema, model_dir)
         writer.close()
     acc.wait_for_everyone()
     return TrainResult(out_dir=out_dir, model_dir=model_dir, history=list(history))
@@ -310,9 +315,7 @@ def export_checkpoint(
     acc = build_accelerator(config, cpu=True)
     model, _, _, ema = _prepare(task, config, acc)
     acc.load_state(str(checkpoint))
-    final = copy.deepcopy(acc.unwrap_model(model)).float()
-    ema.copy_to(final)
-    task.export(final.eval(), Path(directory))
+    _export_ema(task, acc, model, ema, Path(directory))
     return Path(directory)
 
 
