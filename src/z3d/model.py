@@ -9,7 +9,10 @@ method does, in the order it happens (paper §3.2–3.3, DECISIONS §1–7):
    in the frame source 0 anchors); their patch tokens at the backbone's ``target_tap`` are
    the clean signal ``x0`` (standardised per channel).
 3. Each target's 12-d pose relative to source 0, translations divided by source 0's median
-   depth, conditions the denoiser through adaLN.
+   depth, conditions the denoiser through adaLN; with a ray camera conditioning
+   (``DiTConfig.camera_conditioning``), every token also gets its patch-centre Plücker ray
+   and (``"rays_prior"``) the sources' 3DFM depth reprojected into its patch, in the same
+   frame and units (:meth:`Z3DModel.camera_geometry`).
 4. Flow matching: ``x_σ = (1-σ) x0 + σ ε``, the denoiser predicts ``ε - x0``.
 5. Sampled tokens are de-standardised and decoded by the frozen DPT head, the other taps
    filled by ``fill`` (DECISIONS §2).
@@ -30,6 +33,7 @@ from z3d.diffusion.schedules import (
     FlowMatchingConfig,
 )
 from z3d.geometry.cameras import pose_vector_12d
+from z3d.geometry.rays import patch_plucker_rays, reprojected_depth, reprojection_prior
 from z3d.utils.shapes import check_shapes
 
 
@@ -129,6 +133,60 @@ class Z3DModel(FrozenEncoderFlowModel):
                 f"Z3DConfig.dit.num_taps {config.dit.num_taps} != backbone taps {len(backbone.tap_layers)}"
             )
         super().__init__(config, backbone, token_dim=backbone.token_dim)
+
+    @torch.no_grad()
+    def camera_geometry(
+        self,
+        *,
+        cam_from_world_src: torch.Tensor,
+        K_src: torch.Tensor,
+        cam_from_world_tgt: torch.Tensor,
+        K_tgt: torch.Tensor,
+        pose_scale: torch.Tensor,
+        grid: tuple[int, int],
+        source_depth: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """Per-token camera features of the targets and the sources for the DiT's conditioning.
+
+        Rays are in source 0's frame with translations divided by ``pose_scale`` (as the
+        12-d pose). The prior reprojects the 3DFM's source depth, rescaled so that source 0's
+        median is 1 in those units (the reprojection baseline's scaling, DECISIONS §5).
+
+        Args:
+            cam_from_world_src, cam_from_world_tgt: poses of the sources and targets (one world).
+            K_src, K_tgt: their intrinsics in pixels of the backbone's input images.
+            pose_scale: source 0's median depth in the poses' units, per sample.
+            grid: the patch grid.
+            source_depth: the 3DFM's depth of the sources (any units; ``"rays_prior"`` only).
+
+        Returns:
+            ``(target_geometry, source_geometry)``; ``(None, None)`` for ``"pose12"``.
+
+        Shapes:
+            cam_from_world_src [B, S_src, 4, 4], K_src [B, S_src, 3, 3], cam_from_world_tgt
+            [B, S_tgt, 4, 4], K_tgt [B, S_tgt, 3, 3], pose_scale [B], source_depth [B, S_src, H, W]
+            -> [B, S_tgt, P, G_tgt], [B, S_src, P, G_src].
+        """
+        dit = self.config.dit
+        if dit.camera_conditioning == "pose12":
+            return None, None
+        patch = self.backbone.patch_size
+        inv_scale = 1.0 / pose_scale.double()
+        ref = cam_from_world_src[:, 0]
+        rays = dict(grid=grid, patch_size=patch, translation_scale=inv_scale)
+        tgt_rays = patch_plucker_rays(cam_from_world_tgt, K_tgt, ref, **rays)  # [B, S_tgt, P, 6]
+        src_rays = patch_plucker_rays(cam_from_world_src, K_src, ref, **rays)  # [B, S_src, P, 6]
+        if dit.camera_conditioning == "rays":
+            return tgt_rays, src_rays
+        if source_depth is None:
+            raise ValueError("source_depth: camera_conditioning='rays_prior' needs the 3DFM's source depth")
+        median0 = source_depth_scale(source_depth.float(), source_depth > 0)  # [B]
+        depth_n = source_depth.float() / median0[:, None, None, None]  # source 0's median = 1
+        depth_tgt = reprojected_depth(
+            depth_n, K_src, cam_from_world_src, K_tgt, cam_from_world_tgt, translation_scale=inv_scale
+        )  # [B, S_tgt, H, W]
+        prior = reprojection_prior(depth_tgt, grid=grid, patch_size=patch, cells=dit.prior_cells)
+        return torch.cat([tgt_rays, prior.to(tgt_rays.device)], dim=-1), src_rays
 
     @torch.no_grad()
     def decode(

@@ -553,6 +553,16 @@ class Z3DPipeline:
         gen = torch.Generator().manual_seed(seed)
         noise = torch.randn(num_samples, S_tgt, P, C, generator=gen).to(device)
         reps = [t.expand(num_samples, *t.shape[1:]) for t in taps]  # L x [N, S_src, P, C]
+        src_K = cams.K[0].float().cpu().clone()
+        src_K[:, :2, 2] -= 0.5  # VGGT's principal point (W/2, H/2) -> integer pixel centres
+        src_cams = cams.cam_from_world[0].float().cpu().clone()
+        src_cams[:, :3, 3] *= scale
+        tgt_geo, src_geo = model.camera_geometry(
+            cam_from_world_src=(src_pose if src_pose is not None else src_cams.double())[None],
+            K_src=src_K[None], cam_from_world_tgt=tgt_pose[None], K_tgt=K_out[None].float(),
+            pose_scale=pose_scale, grid=grid, source_depth=src_pred.depth.float().cpu(),
+        )  # fmt: skip  # [1, S_tgt, P, G_tgt], [1, S_src, P, G_src] (None for pose12)
+        expand = lambda g: None if g is None else g.to(device).expand(num_samples, *g.shape[1:])  # noqa: E731
         with self._autocast():
             x0 = sample_tokens(
                 model.denoiser,
@@ -562,14 +572,12 @@ class Z3DPipeline:
                 config=model.config.flow,
                 noise=noise,
                 num_steps=num_steps,
+                target_geometry=expand(tgt_geo),
+                source_geometry=expand(src_geo),
             )
         target_tokens = model.standardizer.denormalize(x0.float())  # [N, S_tgt, P, C]
         decoded = model.decode(target_tokens, grid=grid, sources=reps)
         samples = decoded.depth.float().cpu() * scale  # [N, S_tgt, H, W]
-        src_K = cams.K[0].float().cpu().clone()
-        src_K[:, :2, 2] -= 0.5  # VGGT's principal point (W/2, H/2) -> integer pixel centres
-        src_cams = cams.cam_from_world[0].float().cpu().clone()
-        src_cams[:, :3, 3] *= scale
         return Z3DPrediction(
             depth=samples.mean(dim=0),
             depth_std=samples.std(dim=0, correction=0) if num_samples > 1 else None,

@@ -13,6 +13,14 @@ Reads in the table's order:
 5. ``FinalLayer``: adaLN-Zero cross-attention + MLP, then a zero-initialised linear to the
    token dimension: the predicted flow velocity ``ε − x0``.
 
+Camera conditioning (``DiTConfig.camera_conditioning``): ``"pose12"`` is the paper's (the
+12-d pose through adaLN only). ``"rays"`` adds, on top, an embedding of every target token's
+patch-centre Plücker ray to that token and of every source token's ray to its context entry
+(this carries the intrinsics). ``"rays_prior"`` also adds, to each target token, an embedding
+of the sources' depth reprojected into that patch (log-depth and coverage on a sub-grid of
+cells). The per-token features are computed outside the DiT (:mod:`z3d.geometry.rays`,
+:meth:`z3d.model.Z3DModel.camera_geometry`); the DiT only embeds them.
+
 Width = token dim (DECISIONS §9): a narrower DiT cannot fit the velocity of 2048-d tokens.
 """
 
@@ -28,12 +36,16 @@ from torch import nn
 from torch.utils.checkpoint import checkpoint
 
 from z3d.diffusion.pose_encoder import PoseEncoder, PoseEncoderConfig
+from z3d.geometry.rays import PLUCKER_DIM, prior_dim
 from z3d.layers.adaln import AdaLNModulation, gate, modulate
 from z3d.layers.attention import Attention
 from z3d.layers.cross_attention import CrossAttention, CrossAttentionKV
 from z3d.layers.mlp import Mlp
 from z3d.layers.rope import RotaryEmbedding2D
 from z3d.utils.shapes import check_shapes
+
+CameraConditioning = Literal["pose12", "rays", "rays_prior"]
+CAMERA_CONDITIONINGS: tuple[str, ...] = ("pose12", "rays", "rays_prior")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -62,6 +74,10 @@ class DiTConfig:
         norm_eps: epsilon of all layer norms.
         activation_checkpointing: recompute each block in backward (only when grad is on).
         pose_encoder: the pose encoder; its output width is ``width``.
+        camera_conditioning: ``"pose12"`` (the paper: adaLN only), ``"rays"`` (+ per-token
+            Plücker rays of targets and sources), ``"rays_prior"`` (+ the reprojected source
+            depth per target token); see the module docstring.
+        prior_cells: cells per patch side of the reprojected-depth prior (``"rays_prior"``).
     """
 
     width: int
@@ -83,6 +99,8 @@ class DiTConfig:
     norm_eps: float = 1e-6
     activation_checkpointing: bool = False
     pose_encoder: PoseEncoderConfig = field(default_factory=PoseEncoderConfig)
+    camera_conditioning: CameraConditioning = "pose12"
+    prior_cells: int = 7
 
     def __post_init__(self) -> None:
         for name in ("width", "depth", "num_heads", "num_taps", "max_views", "frequency_embedding_size"):
@@ -99,6 +117,13 @@ class DiTConfig:
             raise ValueError("DiTConfig.frequency_embedding_size must be even")
         if self.cross_attn_modulation not in ("none", "adaln_zero"):
             raise ValueError(f"DiTConfig.cross_attn_modulation: unknown {self.cross_attn_modulation!r}")
+        if self.camera_conditioning not in CAMERA_CONDITIONINGS:
+            raise ValueError(
+                f"DiTConfig.camera_conditioning: unknown {self.camera_conditioning!r} "
+                f"(one of {', '.join(CAMERA_CONDITIONINGS)})"
+            )
+        if self.prior_cells < 1:
+            raise ValueError(f"DiTConfig.prior_cells must be >= 1, got {self.prior_cells}")
 
     @property
     def in_dim(self) -> int:
@@ -109,6 +134,20 @@ class DiTConfig:
     def source_dim(self) -> int:
         """Channels of each source tap."""
         return self.width if self.tap_dim is None else self.tap_dim
+
+    @property
+    def target_geometry_dim(self) -> int:
+        """Per-token camera features of a target token (0: none, the paper's ``pose12``)."""
+        if self.camera_conditioning == "rays":
+            return PLUCKER_DIM
+        if self.camera_conditioning == "rays_prior":
+            return PLUCKER_DIM + prior_dim(self.prior_cells)
+        return 0
+
+    @property
+    def source_geometry_dim(self) -> int:
+        """Per-token camera features of a source token (0: none)."""
+        return 0 if self.camera_conditioning == "pose12" else PLUCKER_DIM
 
 
 def dit_vggt_1b() -> DiTConfig:
@@ -389,6 +428,10 @@ class DiT(nn.Module):
         )
         self.pose_encoder = PoseEncoder(config.pose_encoder, out_dim=config.width)
         self.source_embedder = SourceEmbedder(config)
+        if config.target_geometry_dim:
+            self.target_geometry_embed = Mlp(config.target_geometry_dim, config.width, config.width)
+        if config.source_geometry_dim:
+            self.source_geometry_embed = Mlp(config.source_geometry_dim, config.width, config.width)
         self.blocks = nn.ModuleList(DiTBlock(config) for _ in range(config.depth))
         self.final_layer = FinalLayer(config)
         self.initialize_weights()
@@ -409,21 +452,40 @@ class DiT(nn.Module):
         self.final_layer.reset_parameters()
 
     def precompute_context(
-        self, sources: Sequence[torch.Tensor], *, source_grid: tuple[int, int]
+        self,
+        sources: Sequence[torch.Tensor],
+        *,
+        source_grid: tuple[int, int],
+        source_geometry: torch.Tensor | None = None,
     ) -> ContextCache:
         """Embed the sources and project the cross-attention keys/values of every layer, once.
 
         Args:
             sources: the source tokens of every tap (clean; fixed during sampling).
             source_grid: the source views' patch grid ``(h_src, w_src)``.
+            source_geometry: per-token camera features of the sources (ray conditionings).
 
         Returns:
             The cache to pass as ``forward(..., context=cache)``.
 
         Shapes:
-            sources ``L x [B, S_src, P_src, C_tap]`` -> per layer ``[B, heads, L*S_src*P_src, head_dim]``.
+            sources ``L x [B, S_src, P_src, C_tap]``, source_geometry ``[B, S_src, P_src, G_src]``
+            -> per layer ``[B, heads, L*S_src*P_src, head_dim]``.
         """
         context = self.source_embedder(sources, source_grid)  # (B, M, D)
+        cfg = self.config
+        if cfg.source_geometry_dim:
+            if source_geometry is None:
+                raise ValueError(
+                    f"source_geometry: required by camera_conditioning={cfg.camera_conditioning!r}"
+                )
+            check_shapes(
+                source_geometry=(source_geometry, f"B S_src P_src {cfg.source_geometry_dim}"),
+                source0=(sources[0], "B S_src P_src C"),
+            )
+            geo = self.source_geometry_embed(source_geometry.to(context.dtype))  # (B, S_src, P_src, D)
+            geo = geo.flatten(1, 2)  # (B, S_src*P_src, D)
+            context = context + geo.repeat(1, cfg.num_taps, 1)  # the same ray for every tap (tap-major)
         layers = [block.cross.attn.project_context(context) for block in self.blocks]
         layers.append(self.final_layer.cross.attn.project_context(context))
         return ContextCache(layers=tuple(layers))
@@ -438,6 +500,8 @@ class DiT(nn.Module):
         sources: Sequence[torch.Tensor] | None = None,
         source_grid: tuple[int, int] | None = None,
         context: ContextCache | None = None,
+        target_geometry: torch.Tensor | None = None,
+        source_geometry: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Predict the flow velocity of the noisy target tokens.
 
@@ -449,12 +513,15 @@ class DiT(nn.Module):
             sources: the source tokens of all taps; or pass ``context`` instead.
             source_grid: the source patch grid (default: ``grid``), used with ``sources``.
             context: keys/values from :meth:`precompute_context` (the sampling cache).
+            target_geometry: per-token camera features of the targets (ray conditionings).
+            source_geometry: per-token camera features of the sources, used with ``sources``.
 
         Returns:
             The velocity ``ε − x0`` predicted for every target token.
 
         Shapes:
-            x_t ``[B, S_tgt, P, C]``, t ``[B]``, pose12 ``[B, S_tgt, 12]`` -> ``[B, S_tgt, P, C]``.
+            x_t ``[B, S_tgt, P, C]``, t ``[B]``, pose12 ``[B, S_tgt, 12]``,
+            target_geometry ``[B, S_tgt, P, G_tgt]`` -> ``[B, S_tgt, P, C]``.
         """
         cfg = self.config
         check_shapes(x_t=(x_t, f"B S P {cfg.in_dim}"), t=(t, "B"), pose12=(pose12, "B S 12"))
@@ -465,7 +532,9 @@ class DiT(nn.Module):
             raise ValueError("DiT.forward: pass exactly one of sources= and context=")
         if context is None:
             source_grid = tuple(grid) if source_grid is None else source_grid
-            context = self.precompute_context(sources, source_grid=source_grid)
+            context = self.precompute_context(
+                sources, source_grid=source_grid, source_geometry=source_geometry
+            )
         if len(context.layers) != cfg.depth + 1:
             raise ValueError(
                 f"context: {len(context.layers)} layers of keys/values, expected depth + 1 = {cfg.depth + 1}"
@@ -473,6 +542,18 @@ class DiT(nn.Module):
         if context.batch_size != batch:
             raise ValueError(f"context: batch size {context.batch_size} does not match x_t's B={batch}")
         x = self.x_embed(x_t)  # (B, S_tgt, P, D)
+        if cfg.target_geometry_dim:
+            if target_geometry is None:
+                raise ValueError(
+                    f"target_geometry: required by camera_conditioning={cfg.camera_conditioning!r}"
+                )
+            check_shapes(
+                target_geometry=(
+                    target_geometry,
+                    f"{batch} {num_views} {num_tokens} {cfg.target_geometry_dim}",
+                )
+            )
+            x = x + self.target_geometry_embed(target_geometry.to(x.dtype))  # (B, S_tgt, P, D)
         if cfg.use_abs_pos:
             x = x + sincos_pos_embed_2d(*grid, cfg.width, device=x.device).to(x.dtype)
         c = self.t_embedder(t)[:, None] + self.pose_encoder(pose12)  # (B, S_tgt, D): one per target view

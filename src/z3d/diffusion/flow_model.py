@@ -56,6 +56,8 @@ class FrozenEncoderFlowModel(nn.Module):
         *,
         grid: tuple[int, int],
         generators: Sequence[torch.Generator],
+        target_geometry: torch.Tensor | None = None,
+        source_geometry: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Velocity MSE of one batch (one generator per sample: noise independent of batching).
 
@@ -64,8 +66,9 @@ class FrozenEncoderFlowModel(nn.Module):
         """
         x0 = self.standardizer.normalize(x0_tokens.float())
         return flow_matching_loss(
-            self.denoiser, x0, sources, pose12, grid=grid, generators=generators, flow=self.config.flow
-        )
+            self.denoiser, x0, sources, pose12, grid=grid, generators=generators, flow=self.config.flow,
+            target_geometry=target_geometry, source_geometry=source_geometry,
+        )  # fmt: skip
 
     @torch.no_grad()
     def sample(
@@ -77,6 +80,8 @@ class FrozenEncoderFlowModel(nn.Module):
         num_steps: int | None = None,
         generator: torch.Generator | None = None,
         use_cache: bool = True,
+        target_geometry: torch.Tensor | None = None,
+        source_geometry: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Sample de-standardised target tokens ``[B, S_tgt, P, C]`` (float32)."""
         tokens = sample_tokens(
@@ -88,5 +93,7 @@ class FrozenEncoderFlowModel(nn.Module):
             generator=generator,
             num_steps=num_steps,
             use_cache=use_cache,
+            target_geometry=target_geometry,
+            source_geometry=source_geometry,
         )
         return self.standardizer.denormalize(tokens)

@@ -19,6 +19,8 @@ def flow_matching_loss(
     grid: tuple[int, int],
     generators: Sequence[torch.Generator],
     flow: FlowMatchingConfig,
+    target_geometry: torch.Tensor | None = None,
+    source_geometry: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Velocity MSE of one batch, the objective of Z3D and of the Depth Diffusion baseline.
 
@@ -33,6 +35,7 @@ def flow_matching_loss(
         grid: the target patch grid.
         generators: one RNG per sample.
         flow: schedule settings.
+        target_geometry, source_geometry: per-token camera features (see :class:`DiT`).
 
     Returns:
         The scalar mean squared velocity error (float32).
@@ -49,5 +52,8 @@ def flow_matching_loss(
     ).to(x0.device)  # [B]
     noise = torch.stack([torch.randn(S, P, C, generator=g) for g in generators]).to(x0.device)
     x_t = add_noise(x0, noise, sigma)
-    velocity = denoiser(x_t, sigma, pose12, grid=grid, sources=sources)
+    velocity = denoiser(
+        x_t, sigma, pose12, grid=grid, sources=sources,
+        target_geometry=target_geometry, source_geometry=source_geometry,
+    )  # fmt: skip
     return torch.mean((velocity.float() - velocity_target(x0, noise)) ** 2)

@@ -124,6 +124,8 @@ def sample_tokens(
     generator: torch.Generator | None = None,
     num_steps: int | None = None,
     use_cache: bool = True,
+    target_geometry: torch.Tensor | None = None,
+    source_geometry: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Sample (standardised) target tokens conditioned on the sources and the target poses.
 
@@ -141,6 +143,7 @@ def sample_tokens(
         generator: RNG for the noise.
         num_steps: overrides ``config.num_inference_steps``.
         use_cache: project the cross-attention keys/values once instead of every step.
+        target_geometry, source_geometry: per-token camera features (see :class:`DiT`).
 
     Returns:
         The sampled target tokens, float32.
@@ -155,12 +158,19 @@ def sample_tokens(
     check_shapes(noise=(noise, f"{batch} {num_views} {num_tokens} {dim}"))
     shift = config.resolve_shift(num_views=num_views, num_tokens=num_tokens, dim=dim)
     source_grid = tuple(grid) if source_grid is None else source_grid
-    context = denoiser.precompute_context(sources, source_grid=source_grid) if use_cache else None
+    context = (
+        denoiser.precompute_context(sources, source_grid=source_grid, source_geometry=source_geometry)
+        if use_cache
+        else None
+    )
 
     def velocity_fn(x: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
         if context is not None:
-            return denoiser(x, sigma, pose12, grid=grid, context=context)
-        return denoiser(x, sigma, pose12, grid=grid, sources=sources, source_grid=source_grid)
+            return denoiser(x, sigma, pose12, grid=grid, context=context, target_geometry=target_geometry)
+        return denoiser(
+            x, sigma, pose12, grid=grid, sources=sources, source_grid=source_grid,
+            target_geometry=target_geometry, source_geometry=source_geometry,
+        )  # fmt: skip
 
     return sample_flow(
         velocity_fn,

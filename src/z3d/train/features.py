@@ -16,8 +16,12 @@ Layout of a cache directory::
 
 A shard holds, for sample ``i``: ``{i}.source_tap{l}`` ``[S_src, P, C]`` per tap ``l``,
 ``{i}.target_tokens`` ``[S_tgt, P, C]``, ``{i}.cam_from_world_src`` ``[S_src, 4, 4]``,
-``{i}.cam_from_world_tgt`` ``[S_tgt, 4, 4]`` and ``{i}.depth_scale`` ``[]``. An interrupted
-write is resumed: shards already on disk under the same plan are kept.
+``{i}.cam_from_world_tgt`` ``[S_tgt, 4, 4]``, ``{i}.depth_scale`` ``[]``, and (format 2) the
+intrinsics ``{i}.K_src`` ``[S_src, 3, 3]`` / ``{i}.K_tgt`` ``[S_tgt, 3, 3]`` and the 3DFM's own
+depth of the sources ``{i}.source_depth`` ``[S_src, H, W]`` (decoded from the cached source
+taps, in the 3DFM's units), which the ray and reprojection-prior camera conditionings read.
+An interrupted write is resumed: shards already on disk under the same plan are kept.
+Format-1 caches still load; their samples carry no intrinsics or source depth.
 """
 
 from __future__ import annotations
@@ -45,7 +49,7 @@ _DTYPES: dict[str, torch.dtype] = {
 PLAN_NAME = "cache.json"
 INDEX_NAME = "index.json"
 FORMAT = "z3d-feature-cache"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -55,6 +59,7 @@ class CachedFeatures:
     Shapes:
         source_taps L x [S_src, P, C]; target_tokens [S_tgt, P, C];
         cam_from_world_src [S_src, 4, 4]; cam_from_world_tgt [S_tgt, 4, 4]; depth_scale [];
+        K_src [S_src, 3, 3]; K_tgt [S_tgt, 3, 3]; source_depth [S_src, H, W] (3DFM units);
         grid: the patch grid ``(h, w)`` with ``P = h·w``.
     """
 
@@ -64,6 +69,9 @@ class CachedFeatures:
     cam_from_world_tgt: torch.Tensor
     depth_scale: torch.Tensor
     grid: tuple[int, int]
+    K_src: torch.Tensor | None = None
+    K_tgt: torch.Tensor | None = None
+    source_depth: torch.Tensor | None = None
 
 
 @torch.no_grad()
@@ -126,7 +134,9 @@ def _add_batch(
     """Encode one collated batch and add its per-sample tensors to a shard's dict."""
     src, tgt = batch.sources, batch.targets
     with autocast:
-        taps, tokens, _grid = encode_features(backbone, src.images.to(device), tgt.images.to(device))
+        taps, tokens, grid = encode_features(backbone, src.images.to(device), tgt.images.to(device))
+    with torch.no_grad():
+        src_depth = backbone.decode_depth(list(taps), grid=grid).depth.float()  # [B, S_src, H, W]
     scale = source0_depth_scale(src.depth, src.valid)  # [B]
     for j in range(tokens.shape[0]):
         i = first_index + j
@@ -136,6 +146,9 @@ def _add_batch(
         tensors[f"{i}.cam_from_world_src"] = src.cam_from_world[j].float().contiguous()
         tensors[f"{i}.cam_from_world_tgt"] = tgt.cam_from_world[j].float().contiguous()
         tensors[f"{i}.depth_scale"] = scale[j].float().reshape(()).clone()
+        tensors[f"{i}.K_src"] = src.K[j].float().contiguous()
+        tensors[f"{i}.K_tgt"] = tgt.K[j].float().contiguous()
+        tensors[f"{i}.source_depth"] = src_depth[j].to(torch.float16).cpu().contiguous()
 
 
 def write_feature_cache(
@@ -335,6 +348,7 @@ class FeatureCache(Dataset):
         def get(name: str) -> torch.Tensor:
             return f.get_tensor(f"{i}.{name}")
 
+        has_geometry = int(self.index.get("format_version", 1)) >= 2
         return CachedFeatures(
             source_taps=tuple(get(f"source_tap{k}").float() for k in range(self.num_taps)),
             target_tokens=get("target_tokens").float(),
@@ -342,6 +356,9 @@ class FeatureCache(Dataset):
             cam_from_world_tgt=get("cam_from_world_tgt"),
             depth_scale=get("depth_scale"),
             grid=self.grid,
+            K_src=get("K_src") if has_geometry else None,
+            K_tgt=get("K_tgt") if has_geometry else None,
+            source_depth=get("source_depth").float() if has_geometry else None,
         )
 
     def target_tokens(self, indices: Sequence[int]) -> list[torch.Tensor]:

@@ -199,7 +199,9 @@ class Z3DBatch:
     Shapes:
         cam_from_world_src0 [B, 4, 4]; cam_from_world_tgt [B, S_tgt, 4, 4]; depth_scale [B];
         source_images [B, S_src, 3, H, W]; target_images [B, S_tgt, 3, H, W];
-        source_taps L x [B, S_src, P, C]; target_tokens [B, S_tgt, P, C].
+        source_taps L x [B, S_src, P, C]; target_tokens [B, S_tgt, P, C];
+        cam_from_world_src [B, S_src, 4, 4]; K_src [B, S_src, 3, 3]; K_tgt [B, S_tgt, 3, 3];
+        source_depth [B, S_src, H, W] (the 3DFM's, from a feature cache).
     """
 
     positions: tuple[int, ...]
@@ -211,6 +213,10 @@ class Z3DBatch:
     source_taps: tuple[torch.Tensor, ...] | None = None
     target_tokens: torch.Tensor | None = None
     grid: tuple[int, int] | None = None
+    cam_from_world_src: torch.Tensor | None = None
+    K_src: torch.Tensor | None = None
+    K_tgt: torch.Tensor | None = None
+    source_depth: torch.Tensor | None = None
 
 
 class Z3DTrainModule(nn.Module):
@@ -247,7 +253,33 @@ class Z3DTrainModule(nn.Module):
             batch.cam_from_world_tgt.to(device),
             batch.depth_scale.to(device),
         )  # [B, S_tgt, 12]
-        return z3d.flow_loss(list(taps), tokens, pose12, grid=grid, generators=generators)
+        tgt_geo, src_geo = self._camera_geometry(batch, taps, grid)
+        return z3d.flow_loss(
+            list(taps), tokens, pose12, grid=grid, generators=generators,
+            target_geometry=None if tgt_geo is None else tgt_geo.to(device),
+            source_geometry=None if src_geo is None else src_geo.to(device),
+        )  # fmt: skip
+
+    def _camera_geometry(self, batch: Z3DBatch, taps, grid):
+        """The per-token camera features of the run's conditioning (none for ``pose12``)."""
+        z3d = self.z3d
+        conditioning = z3d.config.dit.camera_conditioning
+        if conditioning == "pose12":
+            return None, None
+        if batch.K_src is None or batch.K_tgt is None or batch.cam_from_world_src is None:
+            raise ValueError(
+                f"camera_conditioning={conditioning!r} needs intrinsics: a feature cache of format 2 "
+                "(rerun `z3d features`) or on-the-fly samples"
+            )
+        source_depth = batch.source_depth
+        if conditioning == "rays_prior" and source_depth is None:
+            source_depth = z3d.backbone.decode_depth(list(taps), grid=grid).depth.float()  # [B, S_src, H, W]
+        return z3d.camera_geometry(
+            cam_from_world_src=batch.cam_from_world_src.cpu(), K_src=batch.K_src.cpu(),
+            cam_from_world_tgt=batch.cam_from_world_tgt.cpu(), K_tgt=batch.K_tgt.cpu(),
+            pose_scale=batch.depth_scale.cpu(), grid=grid,
+            source_depth=None if source_depth is None else source_depth.cpu(),
+        )  # fmt: skip
 
 
 # -- the task ---------------------------------------------------------------------------------
@@ -335,6 +367,12 @@ class Z3DTask(FrozenBackboneTask):
                 ),  # L x [B, S_src, P, C]
                 target_tokens=torch.stack([f.target_tokens for f in feats]),  # [B, S_tgt, P, C]
                 grid=first.grid,
+                cam_from_world_src=torch.stack([f.cam_from_world_src for f in feats]),  # [B, S_src, 4, 4]
+                K_src=None if first.K_src is None else torch.stack([f.K_src for f in feats]),
+                K_tgt=None if first.K_tgt is None else torch.stack([f.K_tgt for f in feats]),
+                source_depth=(
+                    None if first.source_depth is None else torch.stack([f.source_depth for f in feats])
+                ),  # [B, S_src, H, W]
             )
         from z3d.data.sample import collate
 
@@ -347,6 +385,9 @@ class Z3DTask(FrozenBackboneTask):
             depth_scale=source0_depth_scale(src.depth, src.valid),  # GT scale in training (DECISIONS §5)
             source_images=src.images,
             target_images=tgt.images,
+            cam_from_world_src=src.cam_from_world,
+            K_src=src.K,
+            K_tgt=tgt.K,
         )
 
     def loss(

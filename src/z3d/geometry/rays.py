@@ -1,0 +1,190 @@
+"""Per-token camera geometry: Plücker rays of patch centres and a reprojected-depth prior.
+
+Both are expressed in **source 0's camera frame** with translations divided by the pose scale
+(source 0's median depth, DECISIONS §5), exactly as the 12-d relative pose is, so they are
+invariant to the world frame and to the scene's units.
+
+* :func:`patch_plucker_rays`: the ray through the centre of every patch of a view, as
+  Plücker coordinates ``(d, o × d)`` (unit direction ``d``, origin ``o`` = the camera centre).
+  Unlike the 12-d pose it carries the intrinsics: a wider field of view spreads the
+  directions.
+* :func:`reprojection_prior`: the sources' depth z-buffered into every target camera (nearest
+  source point wins, as the reprojection baseline), then pooled per patch on a ``cells x cells``
+  sub-grid: the log of the mean observed depth of each cell and the fraction of its pixels
+  that some source point reached (its coverage). Unobserved cells read 0 / 0.
+
+Conventions: OpenCV cameras, ``K`` in pixels, pixel (row i, col j) centred at ``(u, v) = (j, i)``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from z3d.geometry.cameras import relative_pose
+from z3d.geometry.projection import reproject_depth
+from z3d.utils.shapes import check_shapes
+
+PLUCKER_DIM = 6
+
+
+def patch_centers(
+    grid: tuple[int, int], patch_size: int, *, device=None, dtype=torch.float64
+) -> torch.Tensor:
+    """Pixel coordinates ``(u, v)`` of every patch centre, row-major over the patch grid.
+
+    Shapes:
+        -> ``[h*w, 2]``.
+    """
+    h, w = grid
+    offset = (patch_size - 1) / 2.0  # pixel j is centred at u = j
+    rows = torch.arange(h, device=device, dtype=dtype) * patch_size + offset
+    cols = torch.arange(w, device=device, dtype=dtype) * patch_size + offset
+    v, u = torch.meshgrid(rows, cols, indexing="ij")
+    return torch.stack([u.reshape(-1), v.reshape(-1)], dim=-1)  # [h*w, 2]
+
+
+def patch_plucker_rays(
+    cam_from_world: torch.Tensor,
+    K: torch.Tensor,
+    cam_from_world_ref: torch.Tensor,
+    *,
+    grid: tuple[int, int],
+    patch_size: int,
+    translation_scale: torch.Tensor,
+) -> torch.Tensor:
+    """Plücker coordinates ``(d, o × d)`` of every patch-centre ray, in the reference camera's frame.
+
+    Args:
+        cam_from_world: the views' poses (OpenCV).
+        K: the views' intrinsics in pixels (of the image the patch grid tiles).
+        cam_from_world_ref: the reference camera (source 0) of each sample.
+        grid: the patch grid ``(h, w)``.
+        patch_size: pixels per patch side.
+        translation_scale: multiplies translations (``1 / median depth of source 0``) per sample.
+
+    Returns:
+        float32 rays; the first three channels are the unit direction, the last three the moment.
+
+    Shapes:
+        cam_from_world [B, S, 4, 4], K [B, S, 3, 3], cam_from_world_ref [B, 4, 4],
+        translation_scale [B] -> [B, S, h*w, 6].
+    """
+    check_shapes(
+        cam_from_world=(cam_from_world, "B S 4 4"), K=(K, "B S 3 3"),
+        cam_from_world_ref=(cam_from_world_ref, "B 4 4"), translation_scale=(translation_scale, "B"),
+    )  # fmt: skip
+    T = cam_from_world.double()
+    ref_from_cam = relative_pose(cam_from_world_ref.double()[:, None], T)  # [B, S, 4, 4]: ref <- cam
+    uv = patch_centers(grid, patch_size, device=T.device)  # [P, 2]
+    Kd = K.double()
+    x = (uv[None, None, :, 0] - Kd[..., 0:1, 2]) / Kd[..., 0:1, 0]  # [B, S, P]
+    y = (uv[None, None, :, 1] - Kd[..., 1:2, 2]) / Kd[..., 1:2, 1]
+    dirs_cam = torch.stack([x, y, torch.ones_like(x)], dim=-1)  # [B, S, P, 3]
+    d = dirs_cam @ ref_from_cam[..., :3, :3].transpose(-1, -2)  # [B, S, P, 3]
+    d = d / d.norm(dim=-1, keepdim=True)
+    o = ref_from_cam[..., :3, 3] * translation_scale.double()[:, None, None]  # [B, S, 3]
+    m = torch.cross(o[:, :, None].expand_as(d), d, dim=-1)  # [B, S, P, 3]
+    return torch.cat([d, m], dim=-1).float()  # [B, S, P, 6]
+
+
+def prior_dim(cells: int) -> int:
+    """Channels per token of :func:`reprojection_prior`: log-depth and coverage per cell."""
+    return 2 * cells * cells
+
+
+def zbuffer_splat(uv: torch.Tensor, z: torch.Tensor, H: int, W: int) -> torch.Tensor:
+    """Nearest-depth splat of points ``(uv, z)`` to the nearest target pixel; 0 where none lands.
+
+    Shapes:
+        uv [N, 2] (pixel coordinates, centres at integers), z [N] -> [H, W].
+    """
+    col, row = torch.round(uv[:, 0]), torch.round(uv[:, 1])
+    keep = (z > 0) & torch.isfinite(z) & (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    flat = (row[keep] * W + col[keep]).long()
+    out = torch.full((H * W,), float("inf"), dtype=z.dtype, device=z.device)
+    out = out.scatter_reduce(0, flat, z[keep], reduce="amin")
+    return torch.where(torch.isfinite(out), out, torch.zeros_like(out)).reshape(H, W)
+
+
+def reprojected_depth(
+    source_depth: torch.Tensor,
+    K_src: torch.Tensor,
+    cam_from_world_src: torch.Tensor,
+    K_tgt: torch.Tensor,
+    cam_from_world_tgt: torch.Tensor,
+    *,
+    translation_scale: torch.Tensor,
+) -> torch.Tensor:
+    """Normalised source depth z-buffered into every target view.
+
+    ``source_depth`` must already be in the normalised units, those of the poses' translations
+    multiplied by ``translation_scale`` (source 0's median depth ≈ 1).
+
+    Shapes:
+        source_depth [B, S_src, H, W], K_src [B, S_src, 3, 3], cam_from_world_src [B, S_src, 4, 4],
+        K_tgt [B, S_tgt, 3, 3], cam_from_world_tgt [B, S_tgt, 4, 4], translation_scale [B]
+        -> [B, S_tgt, H, W] (0 where no source point landed).
+    """
+    B, S_src, H, W = source_depth.shape
+    S_tgt = cam_from_world_tgt.shape[1]
+    scale = translation_scale.double()
+    src_in_ref = relative_pose(cam_from_world_src.double(), cam_from_world_src.double()[:, :1])  # src <- ref
+    tgt_in_ref = relative_pose(cam_from_world_tgt.double(), cam_from_world_src.double()[:, :1])  # tgt <- ref
+    src_in_ref[..., :3, 3] *= scale[:, None, None]
+    tgt_in_ref[..., :3, 3] *= scale[:, None, None]
+    depth = source_depth.double()  # [B, S_src, H, W]
+    out = torch.zeros(B, S_tgt, H, W, dtype=torch.float64, device=source_depth.device)
+    for b in range(B):
+        for t in range(S_tgt):
+            uv, z = reproject_depth(
+                depth[b], K_src[b].double(), src_in_ref[b],
+                K_tgt[b, t].double().expand(S_src, 3, 3), tgt_in_ref[b, t].expand(S_src, 4, 4),
+            )  # fmt: skip  # [S_src, H, W, 2], [S_src, H, W]
+            valid = (depth[b] > 0) & torch.isfinite(depth[b])
+            z = torch.where(valid, z, torch.zeros_like(z))
+            out[b, t] = zbuffer_splat(uv.reshape(-1, 2), z.reshape(-1), H, W)
+    return out.float()
+
+
+def reprojection_prior(
+    depth_tgt: torch.Tensor, *, grid: tuple[int, int], patch_size: int, cells: int
+) -> torch.Tensor:
+    """Pool a reprojected target depth map into per-token features (log-depth, coverage per cell).
+
+    Each patch is split into ``cells x cells`` cells (``patch_size`` must be divisible by
+    ``cells``); a cell's log-depth is the log of the mean of its observed (> 0) pixels, 0 when
+    none is observed, and its coverage the fraction observed.
+
+    Shapes:
+        depth_tgt [B, S, H, W] -> [B, S, h*w, 2*cells²] (log-depth cells first, then coverage).
+    """
+    if patch_size % cells:
+        raise ValueError(f"reprojection_prior: patch_size {patch_size} is not divisible by cells={cells}")
+    B, S, H, W = depth_tgt.shape
+    h, w = grid
+    if (h * patch_size, w * patch_size) != (H, W):
+        raise ValueError(f"reprojection_prior: grid {grid} x patch {patch_size} does not tile {H}x{W}")
+    k = patch_size // cells
+    observed = (depth_tgt > 0).float()
+    pooled = depth_tgt.reshape(B, S, h, cells, k, w, cells, k)
+    obs = observed.reshape(B, S, h, cells, k, w, cells, k)
+    count = obs.sum(dim=(4, 7))  # [B, S, h, cells, w, cells]
+    total = (pooled * obs).sum(dim=(4, 7))
+    mean = total / count.clamp(min=1)
+    log_depth = torch.where(count > 0, torch.log(mean.clamp(min=1e-6)), torch.zeros_like(mean))
+    coverage = count / (k * k)
+    # -> [B, S, h, w, cells, cells] -> [B, S, h*w, cells²]
+    log_depth = log_depth.permute(0, 1, 2, 4, 3, 5).reshape(B, S, h * w, cells * cells)
+    coverage = coverage.permute(0, 1, 2, 4, 3, 5).reshape(B, S, h * w, cells * cells)
+    return torch.cat([log_depth, coverage], dim=-1)  # [B, S, P, 2*cells²]
+
+
+__all__ = [
+    "PLUCKER_DIM",
+    "patch_centers",
+    "patch_plucker_rays",
+    "prior_dim",
+    "reprojected_depth",
+    "reprojection_prior",
+    "zbuffer_splat",
+]
