@@ -8,7 +8,7 @@ import typer
 
 app = typer.Typer(
     name="analyze",
-    help="Analyses of a frozen 3DFM: which DPT taps carry the depth (supplement §5).",
+    help="Analyses: which DPT taps of a frozen 3DFM carry the depth (supplement §5); diagnostics of a trained Z3D.",
     no_args_is_help=True,
     add_completion=False,
 )
@@ -98,3 +98,53 @@ def layers(
     layer_figure(rows, out / "layers.png", title=f"{name}: depth from subsets of the DPT taps")
     typer.echo(table, nl=False)
     typer.echo(f"wrote {out / 'layers.md'}, {out / 'layers.json'} and {out / 'layers.png'}", err=True)
+
+
+@app.command("z3d")
+def z3d_diagnostics(
+    checkpoint: str = typer.Option(
+        "toy", "--checkpoint", help="Z3D pipeline directory, bundle member or 'toy'"
+    ),
+    data: Path = typer.Option(..., "--data", help="dataset root holding <split>/<scene>/ (mined)"),
+    out: Path = typer.Option(..., "--out", help="output directory (z3d_diagnostics.md, .json)"),
+    protocol: str = typer.Option("1to1", "--protocol", help="1to1 or 2to4"),
+    split: str = typer.Option("test", "--split", help="held-out split"),
+    train_split: str = typer.Option("train", "--train-split", help="the training rooms' split (fit)"),
+    samples: int = typer.Option(20, "--samples", min=1, help="samples per measurement"),
+    num_steps: int = typer.Option(50, "--num-steps", min=1, help="Euler steps (all but the steps sweep)"),
+    steps: str = typer.Option("1,2,4,10,50", "--steps", help="comma-separated step counts of the sweep"),
+    seed: int = typer.Option(0, "--seed", help="noise seed"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing report in --out"),
+) -> None:
+    """Diagnose a Z3D model: identity probe, train vs held-out, σ bands, steps, std vs error."""
+    import json
+
+    import torch
+
+    from z3d.eval.diagnostics import DiagnosticsConfig, diagnostics_markdown, run_diagnostics
+    from z3d.pipeline import Z3DPipeline
+    from z3d.utils.io import atomic_path, write_json_atomic
+
+    report_md, report_json = out / "z3d_diagnostics.md", out / "z3d_diagnostics.json"
+    if not overwrite and (report_md.exists() or report_json.exists()):
+        typer.echo(f"error: {report_json}: a report exists; pass --overwrite to replace it", err=True)
+        raise typer.Exit(2)
+    try:
+        step_counts = tuple(int(s) for s in steps.split(",") if s.strip())
+        config = DiagnosticsConfig(
+            protocol=protocol, split=split, train_split=train_split, samples=samples,
+            steps=step_counts, num_steps=num_steps, seed=seed,
+        )  # fmt: skip
+        pipeline = Z3DPipeline.from_pretrained(checkpoint, mixed_precision="auto")
+        with torch.no_grad():
+            report = run_diagnostics(pipeline, data, config)
+    except (ValueError, FileNotFoundError) as err:
+        typer.echo(f"error: {err}", err=True)
+        raise typer.Exit(2) from None
+    report["config"]["checkpoint"] = checkpoint
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(report_json, json.loads(json.dumps(report)))
+    table = diagnostics_markdown(report)
+    with atomic_path(report_md) as tmp:
+        tmp.write_text(table)
+    typer.echo(table, nl=False)
