@@ -262,6 +262,10 @@ def _peak_gb(device: torch.device) -> float | None:
     return torch.cuda.max_memory_allocated(device) / GB if device.type == "cuda" else None
 
 
+def _peak_reserved_gb(device: torch.device) -> float | None:
+    return torch.cuda.max_memory_reserved(device) / GB if device.type == "cuda" else None
+
+
 def _reset_peak(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
@@ -297,7 +301,8 @@ def _dense_matmul_gflops(dtype: torch.dtype, device: torch.device, *, size: int,
 
 def is_oom(err: BaseException) -> bool:
     """Whether ``err`` is an out-of-memory error of the device."""
-    return isinstance(err, torch.OutOfMemoryError) or "out of memory" in str(err).lower()
+    text = str(err).lower()
+    return isinstance(err, torch.OutOfMemoryError) or "out of memory" in text or "alloc_failed" in text
 
 
 def run_halving(run: Callable[[int], dict], batch_size: int, *, can_retry: Callable[[], bool]) -> dict:
@@ -630,12 +635,15 @@ def _train_once(check: Check, preset: Z3DTrainConfig, stage: int, batch_size: in
     _reset_peak(device)
     baseline = _memory_gb(device)
     marks: list[tuple[float, float]] = []
-    peak: list[float | None] = [None]
+    peak: list[float | None] = [None, None]
 
     def on_step(step: int, loss: float) -> None:
         _sync(device)
         marks.append((time.perf_counter(), loss))
-        peak[0] = _peak_gb(device)  # before the loop's final export copies the model
+        peak[:] = (
+            _peak_gb(device),
+            _peak_reserved_gb(device),
+        )  # before the loop's final export copies the model
 
     start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="z3d_gpu_check_") as out_dir:
@@ -654,7 +662,7 @@ def _train_once(check: Check, preset: Z3DTrainConfig, stage: int, batch_size: in
         "s_per_step_all": durations, "samples_per_s": batch_size / s_step if s_step else None,
         "first_step_s": times[0] - start if times else None, "wall_s": total,
         "losses": losses, "losses_finite": all(math.isfinite(v) for v in losses),
-        "peak_gb": peak[0], "baseline_gb": baseline, "denoiser_params": denoiser_params,
+        "peak_gb": peak[0], "peak_reserved_gb": peak[1], "baseline_gb": baseline, "denoiser_params": denoiser_params,
     }  # fmt: skip
 
 
