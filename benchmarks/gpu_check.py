@@ -36,7 +36,6 @@ accumulation is reported as a projection.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import gc
 import importlib.metadata
@@ -272,11 +271,17 @@ def _reset_peak(device: torch.device) -> None:
 
 
 def count_flops(fn: Callable[[], Any], device: torch.device) -> int:
-    """FLOPs (multiply-add = 2) of ``fn``; on a CPU attention is forced onto the counted math path."""
+    """FLOPs (multiply-add = 2) of ``fn``, attention included.
+
+    Attention runs only on kernels the counter has a formula for: the math path on a CPU (its
+    flash kernel has none); flash / memory-efficient (math as the fallback) on CUDA, not cuDNN.
+    """
     from torch.nn.attention import SDPBackend, sdpa_kernel
 
-    math_path = sdpa_kernel(SDPBackend.MATH) if device.type == "cpu" else contextlib.nullcontext()
-    with torch.no_grad(), math_path, FlopCounterMode(display=False) as counter:
+    backends = [SDPBackend.MATH]
+    if device.type == "cuda":
+        backends = [SDPBackend.FLASH_ATTENTION, SDPBackend.EFFICIENT_ATTENTION, SDPBackend.MATH]
+    with torch.no_grad(), sdpa_kernel(backends), FlopCounterMode(display=False) as counter:
         fn()
     return int(counter.get_total_flops())
 
@@ -616,17 +621,24 @@ def section_train(check: Check, stage: int) -> dict:
     return result
 
 
-def _train_once(check: Check, preset: Z3DTrainConfig, stage: int, batch_size: int) -> dict:
-    device, sizes = check.device, check.sizes
+def check_train_config(preset: Z3DTrainConfig, sizes: Sizes, batch_size: int) -> Z3DTrainConfig:
+    """The preset as the check trains it: ``sizes.steps`` steps of one micro-batch each, bf16,
+    activation checkpointing, no validation / checkpoints / workers, calibrated on one batch."""
     train_cfg = replace(
         preset.train, steps=sizes.steps, batch_size=batch_size, grad_accum=1, mixed_precision="bf16",
         log_every=1, val_every=0, ckpt_every=0, num_workers=0,
     )  # fmt: skip
     dit = replace(preset.model.dit, activation_checkpointing=True)
-    config = replace(
+    return replace(
         preset, model=replace(preset.model, dit=dit), train=train_cfg, effective_batch=None,
         calibration_samples=batch_size, data=replace(preset.data, resolution=(sizes.resolution,) * 2),
     )  # fmt: skip
+
+
+def _train_once(check: Check, preset: Z3DTrainConfig, stage: int, batch_size: int) -> dict:
+    device, sizes = check.device, check.sizes
+    config = check_train_config(preset, sizes, batch_size)
+    train_cfg, dit = config.train, config.model.dit
     dataset = SyntheticSamples(
         num_sources=config.data.num_sources, num_targets=config.data.num_targets, resolution=sizes.resolution
     )

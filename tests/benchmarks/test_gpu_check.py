@@ -184,6 +184,28 @@ def test_synthetic_samples_follow_the_schema(gpu_check) -> None:
     assert torch.allclose(rot @ rot.transpose(-1, -2), torch.eye(3).expand(4, 3, 3), atol=1e-5)
 
 
+def test_full_size_presets_match_the_readme_on_meta(gpu_check) -> None:
+    """What ``build`` and the training sections will check at full size, without allocating it."""
+    from z3d.backbones.vggt import VGGT
+    from z3d.train.z3d_task import Z3D_PRESETS
+
+    readme = gpu_check.README
+    with torch.device("meta"):
+        backbone = VGGT(gpu_check.FULL.backbone())
+    assert sum(p.numel() for p in backbone.parameters()) == readme["backbone_params"]
+    for stage, batch in ((1, 16), (2, 4)):
+        preset = Z3D_PRESETS["vggt1b"][stage](token_dim=backbone.token_dim, num_taps=len(backbone.tap_layers))
+        assert preset.train.batch_size == batch and preset.model.dit.activation_checkpointing
+        with torch.device("meta"):
+            params = sum(p.numel() for p in DiT(preset.model.dit).parameters())
+        assert abs(params - readme["denoiser_params"]) <= 0.02 * readme["denoiser_params"]
+        config = gpu_check.check_train_config(preset, gpu_check.FULL, batch)
+        assert config.effective_batch is None and config.train.grad_accum == 1
+        assert config.train.steps == gpu_check.FULL.steps and config.train.mixed_precision == "bf16"
+        assert config.data.resolution == (518, 518) and config.model.dit == preset.model.dit
+        assert (config.train.val_every, config.train.ckpt_every, config.train.num_workers) == (0, 0, 0)
+
+
 def test_device_runner_dry_run(tmp_path) -> None:
     """benchmarks/gpu_check.sh end to end on the CPU: the report lands in the given directory."""
     env = {**os.environ, "GPU_CHECK_ARGS": "--dry-run --sections build,numerics", "OMP_NUM_THREADS": "1"}
