@@ -45,23 +45,26 @@ if [[ " $ARGS " != *" --dry-run "* ]] && ! "$PY" -c "import torch, sys; sys.exit
 fi
 
 # 2. What the image lacks: carried wheels first, PyPI second (fails fast without a network).
-# shellcheck disable=SC2207  # pip names, one word each
-missing=($("$PY" - <<'PYEOF'
+missing_packages() {  # pip names of the modules the check imports that this python cannot find
+  PYTHONPATH="$SITE${PYTHONPATH:+:$PYTHONPATH}" "$PY" - <<'PYEOF'
 import importlib.util
 needed = {"accelerate": "accelerate", "diffusers": "diffusers", "tensorboard": "tensorboard", "einops": "einops",
           "safetensors": "safetensors", "rich": "rich", "scipy": "scipy", "PIL": "pillow", "numpy": "numpy"}
 print(" ".join(pip for module, pip in needed.items() if importlib.util.find_spec(module) is None))
 PYEOF
-))
-if ((${#missing[@]})); then
-  echo "gpu_check.sh: missing on this machine: ${missing[*]}"
-  if compgen -G "$WHEELS/*.whl" >/dev/null; then
-    "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$SITE" "$WHEELS"/*.whl \
-      || echo "gpu_check.sh: installing $WHEELS failed" >&2
-  else
-    timeout 120 "$PY" -m pip install -q --retries 0 --timeout 10 --no-deps --target "$SITE" "${missing[@]}" \
-      || echo "gpu_check.sh: no $WHEELS and no PyPI: the sections needing ${missing[*]} will fail" >&2
-  fi
+}
+missing=$(missing_packages)
+if [[ -n "$missing" ]] && compgen -G "$WHEELS/*.whl" >/dev/null; then
+  echo "gpu_check.sh: missing on this machine: $missing; installing $WHEELS/*.whl"
+  "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$SITE" "$WHEELS"/*.whl \
+    || echo "gpu_check.sh: installing $WHEELS failed" >&2
+  missing=$(missing_packages)
+fi
+if [[ -n "$missing" ]]; then
+  echo "gpu_check.sh: missing: $missing; trying PyPI"
+  # shellcheck disable=SC2086  # one pip name per word
+  timeout 120 "$PY" -m pip install -q --retries 0 --timeout 10 --no-deps --target "$SITE" $missing \
+    || echo "gpu_check.sh: no PyPI either: the sections needing $missing will fail (see docs/gpu-check.md)" >&2
 fi
 
 # 3. The check, under a hard limit; SIGINT lets it write the report of what it finished.
