@@ -2,7 +2,7 @@
 
 Protocol (docs/models.md): for every scene of a split, ``sets_per_scene`` anchor views spread
 evenly over its cameras; each anchor with ``num_views − 1`` overlapping views
-(:class:`~z3d.train.backbone_task.ViewSetDataset`, fixed seed) is one input set. Depth of every
+(:class:`~z3d.data.view_sets.ViewSetDataset`, fixed seed) is one input set. Depth of every
 view is aligned to GT by per-view IRLS scale and shift (DECISIONS.md §13) and scored with
 AbsRel and δ < 1.25; the means are over views. Cameras are compared relative to view 0, so a
 predicted view 0 that is not exactly the identity costs nothing: rotation error is the angle of
@@ -20,6 +20,7 @@ import torch
 from torch import nn
 
 from z3d.data.sample import Views
+from z3d.data.view_sets import ViewSetDataset, normalize_to_first_view
 from z3d.eval.metrics.depth import evaluate_depth
 from z3d.eval.metrics.names import ABS_REL, DELTA1, DELTA2
 from z3d.geometry.cameras import to_homogeneous
@@ -115,8 +116,6 @@ def evaluate_backbone(
         ``rot_err_deg``, ``trans_err_deg`` (views 1..S−1; absent for S = 1) and
         ``fov_err_deg``, plus ``num_sets`` and ``num_views``.
     """
-    from z3d.train.backbone_task import ViewSetDataset, normalize_to_first_view
-
     c = config or BackboneEvalConfig()
     dataset = ViewSetDataset(root, split, num_views=c.num_views, overlap_range=c.overlap_range, seed=c.seed)
     indices = []
