@@ -49,6 +49,25 @@ def _seed():
     yield
 
 
+@pytest.fixture(scope="session")
+def box_world(tmp_path_factory) -> Path:
+    """Two analytic box-room scenes x 6 views at 56², with overlap matrices, per split (train, test)."""
+    from dataclasses import replace
+
+    from z3d.data.overlap import box_room_scene, scene_overlap
+    from z3d.data.scene import write_scene
+
+    root = tmp_path_factory.mktemp("box_world")
+    for split in ("train", "test"):
+        for i in range(2):
+            scene = box_room_scene(
+                f"{split}_{i}", num_views=6, height=56, width=56, split=split, seed=10 * i + len(split)
+            )
+            overlap, _ = scene_overlap(scene.depth, scene.K, scene.cam_from_world)
+            write_scene(replace(scene, overlap=overlap), root)
+    return root
+
+
 # -- models and scenes of the evaluation, bundle and demo tests ------------------------------
 EVAL_RES = 56
 

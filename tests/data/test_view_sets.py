@@ -2,16 +2,13 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from z3d.data.overlap import box_room_scene, scene_overlap
 from z3d.data.sample import Views
-from z3d.data.scene import write_scene
 from z3d.data.view_sets import ViewSetDataset, normalize_to_first_view
 from z3d.geometry.cameras import invert_rigid
 from z3d.geometry.projection import unproject_depth
@@ -22,17 +19,8 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory) -> Path:
-    """Two analytic box-room scenes x 6 views at 56², with overlap matrices, per split."""
-    root = tmp_path_factory.mktemp("box_world")
-    for split in ("train", "test"):
-        for i in range(2):
-            scene = box_room_scene(
-                f"{split}_{i}", num_views=6, height=RES, width=RES, split=split, seed=10 * i + len(split)
-            )
-            overlap, _ = scene_overlap(scene.depth, scene.K, scene.cam_from_world)
-            write_scene(replace(scene, overlap=overlap), root)
-    return root
+def world(box_world: Path) -> Path:
+    return box_world
 
 
 def _batched(views: list[Views]) -> Views:

@@ -12,8 +12,6 @@ import pytest
 import torch
 
 from z3d.backbones.checkpoint import load_pretrained
-from z3d.data.overlap import box_room_scene, scene_overlap
-from z3d.data.scene import write_scene
 from z3d.train.backbone_task import (
     BackboneTask,
     BackboneTaskConfig,
@@ -30,17 +28,8 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory) -> Path:
-    """Two analytic box-room scenes x 6 views at 56², with overlap matrices, per split."""
-    root = tmp_path_factory.mktemp("box_world")
-    for split in ("train", "test"):
-        for i in range(2):
-            scene = box_room_scene(
-                f"{split}_{i}", num_views=6, height=RES, width=RES, split=split, seed=10 * i + len(split)
-            )
-            overlap, _ = scene_overlap(scene.depth, scene.K, scene.cam_from_world)
-            write_scene(replace(scene, overlap=overlap), root)
-    return root
+def world(box_world: Path) -> Path:
+    return box_world
 
 
 def _tiny_task(root: Path, **kw) -> BackboneTask:
