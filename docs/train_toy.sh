@@ -1,19 +1,24 @@
 #!/usr/bin/env bash
 # The toy models on a trained tiny 3DFM: the exact commands behind docs/models.md.
 #
-#   BB=/work/data/checkpoints/backbone_toy D=/work/data/toy112 R=/work/data/runs C=/work/data/cache \
-#       bash docs/train_toy.sh [STEP ...]
+#   [BB=DIR] [D=DIR] [R=DIR] [C=DIR] bash docs/train_toy.sh [STEP ...]
+#
+# BB: the 3DFM (default data/checkpoints/backbone_toy_v2); D: the mined toy world (default
+# data/toy112); R: the runs (default runs/toy); C: the feature caches (default data/cache/toy).
+# The script works from the repository root, so relative paths, the defaults included, are
+# relative to it wherever it is started from.
 #
 # STEP: features_1to1 z3d_s1 z3d_s2 dd_s1 dd_s2 lvsm (default: all, in that order); features_2to4
 # caches the 2->4 samples too, for longer stage-2 runs (--features, as in z3d_s1).
 # Re-runnable: a finished run (OUT/model/config.json) is skipped, a begun one resumes from its last
 # checkpoint, a finished feature cache is kept. Each step's wall time goes to $R/train_toy.log.
 set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
-BB=${BB:-/work/data/checkpoints/backbone_toy}
-D=${D:-/work/data/toy112}
-R=${R:-/work/data/runs}
-C=${C:-/work/data/cache}
+BB=${BB:-data/checkpoints/backbone_toy_v2}
+D=${D:-data/toy112}
+R=${R:-runs/toy}
+C=${C:-data/cache/toy}
 export OMP_NUM_THREADS=1 # one torch thread per run is fastest for these sizes on 2 cores
 LOG=$R/train_toy.log
 mkdir -p "$R" "$C"

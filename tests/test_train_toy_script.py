@@ -77,3 +77,20 @@ def test_stage_two_runs_on_the_fly_from_stage_one(env: dict[str, str]) -> None:
 def test_unknown_step_is_an_error(env: dict[str, str]) -> None:
     result, calls = _run(env, "nope")
     assert result.returncode == 2 and "unknown step 'nope'" in result.stderr and not calls
+
+
+def test_defaults_are_relative_to_the_repository_root(env: dict[str, str], tmp_path: Path) -> None:
+    """Without BB and D the script names data/... under the repository root, wherever it starts."""
+    stub = Path(env["PATH"].split(":")[0]) / "z3d"
+    stub.write_text('#!/usr/bin/env bash\necho "$PWD $*" >> "$Z3D_CALLS"\n')
+    defaults = {k: v for k, v in env.items() if k not in ("BB", "D")}
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    result = subprocess.run(
+        ["bash", str(SCRIPT), "dd_s1"], env=defaults, cwd=elsewhere, capture_output=True, text=True
+    )
+    assert result.returncode == 0, result.stderr
+    (call,) = Path(env["Z3D_CALLS"]).read_text().splitlines()
+    cwd, _, args = call.partition(" ")
+    assert Path(cwd) == SCRIPT.parents[1]
+    assert "--data data/toy112" in args and "--backbone data/checkpoints/backbone_toy_v2" in args
