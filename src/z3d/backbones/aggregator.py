@@ -23,8 +23,26 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
+class SpecialTokenLayout:
+    """The token layout of a VGGT-family aggregator config (VGGT, WorldMirror, VGGT-Ω).
+
+    Each frame holds a camera token and ``num_register_tokens`` registers before its patches,
+    and each output layer concatenates the frame-attention and the global-attention halves.
+    """
+
+    @property
+    def patch_start_idx(self) -> int:
+        """Index of the first patch token in each frame (camera + registers before it)."""
+        return 1 + self.num_register_tokens
+
+    @property
+    def token_dim(self) -> int:
+        """Width of each output layer: frame part and global (inter-frame) part concatenated."""
+        return 2 * self.embed_dim
+
+
 @dataclass(frozen=True, kw_only=True)
-class AggregatorConfig:
+class AggregatorConfig(SpecialTokenLayout):
     """Aggregator hyper-parameters (defaults: VGGT-1B)."""
 
     embed_dim: int = 1024
@@ -50,16 +68,6 @@ class AggregatorConfig:
             raise ValueError(
                 f"AggregatorConfig: aa_block_size {self.aa_block_size} is not supported (only 1)"
             )
-
-    @property
-    def patch_start_idx(self) -> int:
-        """Index of the first patch token in each frame (camera + registers before it)."""
-        return 1 + self.num_register_tokens
-
-    @property
-    def token_dim(self) -> int:
-        """Width of each output layer: frame part and global part concatenated."""
-        return 2 * self.embed_dim
 
 
 def expand_special_tokens(token: torch.Tensor, B: int, S: int) -> torch.Tensor:

@@ -9,11 +9,13 @@ DECISIONS §2 (``FillMode``).
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from contextlib import nullcontext
 from dataclasses import dataclass
-from typing import Literal, Protocol, runtime_checkable
+from typing import Literal, Protocol, TypeVar, runtime_checkable
 
 import torch
+from torch import nn
 
 FillMode = Literal["replicate", "zeros", "source_mean"]
 FILL_MODES: tuple[FillMode, ...] = ("replicate", "zeros", "source_mean")
@@ -125,6 +127,69 @@ class TokenLayout:
     @property
     def patch_start_idx(self) -> int:
         return self.aggregator.patch_start_idx
+
+    def _backbone_tokens(
+        self,
+        images: torch.Tensor,
+        taps: tuple[torch.Tensor, ...],
+        *,
+        special_from: torch.Tensor,
+        all_layers: tuple[torch.Tensor, ...] | None,
+    ) -> BackboneTokens:
+        """The tokens of ``images`` at the taps; ``special_from`` is the layer the camera head reads."""
+        H, W = images.shape[-2:]
+        ps = self.patch_size
+        return BackboneTokens(
+            taps=taps,
+            tap_layers=self.tap_layers,
+            patch_start_idx=self.patch_start_idx,
+            grid=(H // ps, W // ps),
+            image_size=(H, W),
+            special_tokens=special_from[:, :, : self.patch_start_idx],
+            all_layers=all_layers,
+        )
+
+    def _decode_depth_with(
+        self,
+        head: nn.Module | None,
+        patch_taps: Sequence[torch.Tensor],
+        *,
+        grid: tuple[int, int],
+        head_name: str,
+    ) -> DepthPrediction:
+        """Depth and confidence ``[B, S, H, W]`` from a DPT-style ``head`` run in fp32."""
+        if head is None:
+            raise ValueError(
+                f"{type(self).__name__}.decode_depth: this model was built without a {head_name}"
+            )
+        depth, conf = head([t.float() for t in patch_taps], grid=grid)
+        return DepthPrediction(depth=depth[..., 0], conf=conf)
+
+
+def camera_prediction(pose_enc: torch.Tensor, image_size: tuple[int, int]) -> CameraPrediction:
+    """Cameras from a ``[B, S, 9]`` pose encoding (VGGT's ``absT_quaR_FoV``) of ``(H, W)`` images."""
+    from z3d.geometry.cameras import to_homogeneous
+    from z3d.geometry.pose_encoding import pose_encoding_to_extri_intri
+
+    cam_from_world, K = pose_encoding_to_extri_intri(pose_enc, image_size)
+    return CameraPrediction(pose_enc=pose_enc, cam_from_world=to_homogeneous(cam_from_world), K=K)
+
+
+def scaled_vggt_taps(depth: int) -> tuple[int, ...]:
+    """VGGT-1B's four DPT taps (layers 4, 11, 17, 23 of 24) scaled to a ``depth``-layer aggregator."""
+    return tuple(round(depth * f) - 1 for f in (5 / 24, 12 / 24, 18 / 24, 1.0))
+
+
+ModelT = TypeVar("ModelT", bound=nn.Module)
+ConfigT = TypeVar("ConfigT")
+
+
+def build_model(
+    model_class: Callable[[ConfigT], ModelT], config: ConfigT, *, device: torch.device | str | None = None
+) -> ModelT:
+    """``model_class(config)`` built under ``device``; under ``device="meta"`` it allocates nothing."""
+    with torch.device(device) if device is not None else nullcontext():
+        return model_class(config)
 
 
 def fill_taps(

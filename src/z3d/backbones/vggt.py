@@ -8,14 +8,21 @@ everyone else); which of those taps Z3D diffuses is ``target_tap`` (DECISIONS §
 from __future__ import annotations
 
 from collections.abc import Sequence
-from contextlib import nullcontext
 from dataclasses import dataclass, field, replace
 
 import torch
 from torch import nn
 
 from z3d.backbones.aggregator import Aggregator, AggregatorConfig
-from z3d.backbones.base import BackboneTokens, CameraPrediction, DepthPrediction, TokenLayout
+from z3d.backbones.base import (
+    BackboneTokens,
+    CameraPrediction,
+    DepthPrediction,
+    TokenLayout,
+    build_model,
+    camera_prediction,
+    scaled_vggt_taps,
+)
 from z3d.backbones.image_encoder import DinoV2Config
 from z3d.heads.camera import CameraHead, CameraHeadConfig
 from z3d.heads.dpt import DPTHead, DPTHeadConfig
@@ -111,35 +118,23 @@ class VGGT(TokenLayout, nn.Module):
     def encode(self, images: torch.Tensor, *, return_all_layers: bool = False) -> BackboneTokens:
         """Images ``[B, S, 3, H, W]`` in [0, 1] -> tokens at the DPT taps."""
         layers = self.aggregator(images)
-        H, W = images.shape[-2:]
-        ps = self.patch_size
-        return BackboneTokens(
-            taps=tuple(layers[i] for i in self.tap_layers),
-            tap_layers=self.tap_layers,
-            patch_start_idx=self.patch_start_idx,
-            grid=(H // ps, W // ps),
-            image_size=(H, W),
-            special_tokens=layers[-1][:, :, : self.patch_start_idx],
+        return self._backbone_tokens(
+            images,
+            tuple(layers[i] for i in self.tap_layers),
+            special_from=layers[-1],
             all_layers=tuple(layers) if return_all_layers else None,
         )
 
     def decode_depth(self, patch_taps: Sequence[torch.Tensor], *, grid: tuple[int, int]) -> DepthPrediction:
         """Depth and confidence ``[B, S, H, W]`` from patch tokens at every tap (fp32 head)."""
-        if self.depth_head is None:
-            raise ValueError("VGGT.decode_depth: this model was built without a depth head")
-        depth, conf = self.depth_head([t.float() for t in patch_taps], grid=grid)
-        return DepthPrediction(depth=depth[..., 0], conf=conf)
+        return self._decode_depth_with(self.depth_head, patch_taps, grid=grid, head_name="depth head")
 
     def predict_cameras(self, tokens: BackboneTokens) -> CameraPrediction:
         """Cameras of every frame from the last layer's camera token."""
-        from z3d.geometry.cameras import to_homogeneous
-        from z3d.geometry.pose_encoding import pose_encoding_to_extri_intri
-
         if self.camera_head is None:
             raise ValueError("VGGT.predict_cameras: this model was built without a camera head")
         pose_enc = self.camera_head(tokens.special_tokens[:, :, 0].float())[-1]  # [B, S, 9]
-        cam_from_world, K = pose_encoding_to_extri_intri(pose_enc, tokens.image_size)
-        return CameraPrediction(pose_enc=pose_enc, cam_from_world=to_homogeneous(cam_from_world), K=K)
+        return camera_prediction(pose_enc, tokens.image_size)
 
     # -- full forward ------------------------------------------------------------------
     def forward(self, images: torch.Tensor) -> VGGTOutput:
@@ -177,15 +172,14 @@ def vggt_1b_config() -> VGGTConfig:
 
 def vggt_1b(*, device: torch.device | str | None = None) -> VGGT:
     """The full-size VGGT-1B; under ``device="meta"`` it allocates nothing."""
-    with torch.device(device) if device is not None else nullcontext():
-        return VGGT(vggt_1b_config())
+    return build_model(VGGT, vggt_1b_config(), device=device)
 
 
 def vggt_toy_config(
     *, embed_dim: int = 96, depth: int = 8, num_heads: int = 4, img_size: int = 112
 ) -> VGGTConfig:
     """A toy-world-sized VGGT: same code path as VGGT-1B, four DPT taps, 112² input."""
-    taps = tuple(round(depth * f) - 1 for f in (5 / 24, 12 / 24, 18 / 24, 1.0))
+    taps = scaled_vggt_taps(depth)
     encoder = DinoV2Config(img_size=img_size, embed_dim=embed_dim, depth=2, num_heads=num_heads)
     agg = AggregatorConfig(embed_dim=embed_dim, depth=depth, num_heads=num_heads, image_encoder=encoder)
     dim = agg.token_dim

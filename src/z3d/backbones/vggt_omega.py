@@ -14,14 +14,21 @@ pass through unchanged. Layer i's output is ``concat(frame_i, inter_frame_i)`` (
 from __future__ import annotations
 
 from collections.abc import Sequence
-from contextlib import nullcontext
 from dataclasses import dataclass, field
 
 import torch
 from torch import nn
 
-from z3d.backbones.aggregator import IMAGENET_MEAN, IMAGENET_STD, expand_special_tokens
-from z3d.backbones.base import BackboneTokens, CameraPrediction, DepthPrediction, TokenLayout
+from z3d.backbones.aggregator import IMAGENET_MEAN, IMAGENET_STD, SpecialTokenLayout, expand_special_tokens
+from z3d.backbones.base import (
+    BackboneTokens,
+    CameraPrediction,
+    DepthPrediction,
+    TokenLayout,
+    build_model,
+    camera_prediction,
+    scaled_vggt_taps,
+)
 from z3d.backbones.dinov3 import AxialRotaryEmbedding, DinoV3, DinoV3Config, TableRotary
 from z3d.heads.camera_omega import OmegaCameraHead, OmegaCameraHeadConfig
 from z3d.heads.dense_omega import OmegaDenseHead, omega_dense_head_config
@@ -34,7 +41,7 @@ OMEGA_DROP_PREFIXES = ("text_alignment_head.",)
 
 
 @dataclass(frozen=True, kw_only=True)
-class OmegaAggregatorConfig:
+class OmegaAggregatorConfig(SpecialTokenLayout):
     """Ω aggregator hyper-parameters (defaults: VGGT-Ω 1B).
 
     Attributes:
@@ -72,16 +79,6 @@ class OmegaAggregatorConfig:
                 f"OmegaAggregatorConfig.register_attention_idx {self.register_attention_idx} must be distinct "
                 f"indices in 0..{self.depth - 1}"
             )
-
-    @property
-    def patch_start_idx(self) -> int:
-        """Index of the first patch token in each frame (camera + registers before it)."""
-        return 1 + self.num_register_tokens
-
-    @property
-    def token_dim(self) -> int:
-        """Width of each output layer: frame part and inter-frame part concatenated."""
-        return 2 * self.embed_dim
 
 
 class OmegaAggregator(nn.Module):
@@ -260,35 +257,23 @@ class VGGTOmega(TokenLayout, nn.Module):
         last = self.config.aggregator.depth - 1
         wanted = list(range(last + 1)) if return_all_layers else sorted({*self.tap_layers, last})
         layers = dict(zip(wanted, self.aggregator(images, layers=wanted)))
-        H, W = images.shape[-2:]
-        ps = self.patch_size
-        return BackboneTokens(
-            taps=tuple(layers[i] for i in self.tap_layers),
-            tap_layers=self.tap_layers,
-            patch_start_idx=self.patch_start_idx,
-            grid=(H // ps, W // ps),
-            image_size=(H, W),
-            special_tokens=layers[last][:, :, : self.patch_start_idx],
+        return self._backbone_tokens(
+            images,
+            tuple(layers[i] for i in self.tap_layers),
+            special_from=layers[last],
             all_layers=tuple(layers[i] for i in wanted) if return_all_layers else None,
         )
 
     def decode_depth(self, patch_taps: Sequence[torch.Tensor], *, grid: tuple[int, int]) -> DepthPrediction:
         """Depth and confidence ``[B, S, H, W]`` from patch tokens at every tap (fp32 head)."""
-        if self.dense_head is None:
-            raise ValueError("VGGTOmega.decode_depth: this model was built without a dense head")
-        depth, conf = self.dense_head([t.float() for t in patch_taps], grid=grid)
-        return DepthPrediction(depth=depth[..., 0], conf=conf)
+        return self._decode_depth_with(self.dense_head, patch_taps, grid=grid, head_name="dense head")
 
     def predict_cameras(self, tokens: BackboneTokens) -> CameraPrediction:
         """Cameras of every frame from the last layer's camera and register tokens."""
-        from z3d.geometry.cameras import to_homogeneous
-        from z3d.geometry.pose_encoding import pose_encoding_to_extri_intri
-
         if self.camera_head is None:
             raise ValueError("VGGTOmega.predict_cameras: this model was built without a camera head")
         pose_enc = self.camera_head(tokens.special_tokens.float())  # [B, S, 9]
-        cam_from_world, K = pose_encoding_to_extri_intri(pose_enc, tokens.image_size)
-        return CameraPrediction(pose_enc=pose_enc, cam_from_world=to_homogeneous(cam_from_world), K=K)
+        return camera_prediction(pose_enc, tokens.image_size)
 
     # -- full forward ------------------------------------------------------------------
     def forward(self, images: torch.Tensor) -> VGGTOmegaOutput:
@@ -314,8 +299,7 @@ def vggt_omega_config() -> VGGTOmegaConfig:
 
 def vggt_omega_1b(*, device: torch.device | str | None = None) -> VGGTOmega:
     """The full-size VGGT-Ω; under ``device="meta"`` it allocates nothing."""
-    with torch.device(device) if device is not None else nullcontext():
-        return VGGTOmega(vggt_omega_config())
+    return build_model(VGGTOmega, vggt_omega_config(), device=device)
 
 
 def vggt_omega_tiny_config(*, embed_dim: int = 32, depth: int = 4, num_heads: int = 2) -> VGGTOmegaConfig:
@@ -329,7 +313,7 @@ def vggt_omega_tiny_config(*, embed_dim: int = 32, depth: int = 4, num_heads: in
         image_encoder=encoder,
     )
     dim = agg.token_dim
-    taps = tuple(round(depth * f) - 1 for f in (5 / 24, 12 / 24, 18 / 24, 1.0))
+    taps = scaled_vggt_taps(depth)
     return VGGTOmegaConfig(
         aggregator=agg,
         out_indices=taps,

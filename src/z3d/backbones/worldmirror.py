@@ -15,7 +15,6 @@ dropped explicitly on load (:data:`WORLDMIRROR_DROP_PREFIXES`).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from contextlib import nullcontext
 from dataclasses import dataclass, field, replace
 
 import torch
@@ -23,7 +22,15 @@ import torch.nn.functional as F
 from torch import nn
 
 from z3d.backbones.aggregator import Aggregator, AggregatorConfig, expand_special_tokens
-from z3d.backbones.base import BackboneTokens, CameraPrediction, DepthPrediction, TokenLayout
+from z3d.backbones.base import (
+    BackboneTokens,
+    CameraPrediction,
+    DepthPrediction,
+    TokenLayout,
+    build_model,
+    camera_prediction,
+    scaled_vggt_taps,
+)
 from z3d.backbones.image_encoder import DinoV2Config
 from z3d.heads.camera import CameraHead, CameraHeadConfig
 from z3d.heads.dpt import DPTHead, DPTHeadConfig
@@ -377,36 +384,24 @@ class WorldMirror(TokenLayout, nn.Module):
         all_idx = list(range(self.config.aggregator.depth))
         wanted = all_idx if return_all_layers else list(self.tap_layers)
         layers = dict(zip(wanted, self.aggregator(images, priors=priors, layers=wanted)))
-        H, W = images.shape[-2:]
-        ps = self.patch_size
         taps = tuple(layers[i] for i in self.tap_layers)
-        return BackboneTokens(
-            taps=taps,
-            tap_layers=self.tap_layers,
-            patch_start_idx=self.patch_start_idx,
-            grid=(H // ps, W // ps),
-            image_size=(H, W),
-            special_tokens=taps[-1][:, :, : self.patch_start_idx],
+        return self._backbone_tokens(
+            images,
+            taps,
+            special_from=taps[-1],
             all_layers=tuple(layers[i] for i in all_idx) if return_all_layers else None,
         )
 
     def decode_depth(self, patch_taps: Sequence[torch.Tensor], *, grid: tuple[int, int]) -> DepthPrediction:
         """Depth and confidence ``[B, S, H, W]`` from patch tokens at every tap (fp32 head)."""
-        if self.depth_head is None:
-            raise ValueError("WorldMirror.decode_depth: this model was built without a depth head")
-        depth, conf = self.depth_head([t.float() for t in patch_taps], grid=grid)
-        return DepthPrediction(depth=depth[..., 0], conf=conf)
+        return self._decode_depth_with(self.depth_head, patch_taps, grid=grid, head_name="depth head")
 
     def predict_cameras(self, tokens: BackboneTokens) -> CameraPrediction:
         """Cameras of every frame from the last tap's camera token."""
-        from z3d.geometry.cameras import to_homogeneous
-        from z3d.geometry.pose_encoding import pose_encoding_to_extri_intri
-
         if self.camera_head is None:
             raise ValueError("WorldMirror.predict_cameras: this model was built without a camera head")
         pose_enc = self.camera_head(tokens.special_tokens[:, :, 0].float())[-1]  # [B, S, 9]
-        cam_from_world, K = pose_encoding_to_extri_intri(pose_enc, tokens.image_size)
-        return CameraPrediction(pose_enc=pose_enc, cam_from_world=to_homogeneous(cam_from_world), K=K)
+        return camera_prediction(pose_enc, tokens.image_size)
 
     # -- full forward ------------------------------------------------------------------
     def forward(self, images: torch.Tensor, *, priors: WorldMirrorPriors | None = None) -> WorldMirrorOutput:
@@ -447,8 +442,7 @@ def worldmirror_config() -> WorldMirrorConfig:
 
 def worldmirror(*, device: torch.device | str | None = None) -> WorldMirror:
     """The full-size WorldMirror; under ``device="meta"`` it allocates nothing."""
-    with torch.device(device) if device is not None else nullcontext():
-        return WorldMirror(worldmirror_config())
+    return build_model(WorldMirror, worldmirror_config(), device=device)
 
 
 def worldmirror_tiny_config(*, embed_dim: int = 32, depth: int = 4, num_heads: int = 2) -> WorldMirrorConfig:
@@ -456,7 +450,7 @@ def worldmirror_tiny_config(*, embed_dim: int = 32, depth: int = 4, num_heads: i
     encoder = DinoV2Config(img_size=28, embed_dim=embed_dim, depth=1, num_heads=num_heads)
     agg = AggregatorConfig(embed_dim=embed_dim, depth=depth, num_heads=num_heads, image_encoder=encoder)
     dim = agg.token_dim
-    taps = tuple(round(depth * f) - 1 for f in (5 / 24, 12 / 24, 18 / 24, 1.0))
+    taps = scaled_vggt_taps(depth)
     dpt = DPTHeadConfig(dim_in=dim, features=16, out_channels=(8, 16, 32, 32))
     return WorldMirrorConfig(
         aggregator=agg,
