@@ -12,7 +12,7 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from contextlib import nullcontext
 from dataclasses import dataclass
-from typing import Literal, Protocol, TypeVar, runtime_checkable
+from typing import Any, Literal, Protocol, TypeVar, runtime_checkable
 
 import torch
 from torch import nn
@@ -164,6 +164,52 @@ class TokenLayout:
             )
         depth, conf = head([t.float() for t in patch_taps], grid=grid)
         return DepthPrediction(depth=depth[..., 0], conf=conf)
+
+
+def check_taps_and_heads(
+    where: str,
+    aggregator: Any,
+    out_indices: Sequence[int],
+    target_tap: int,
+    *,
+    dpt_heads: Mapping[str, Any],
+    camera_head: Any,
+) -> None:
+    """Validate a VGGT-family model config: taps inside the trunk, heads that fit its tokens.
+
+    Args:
+        where: the config's name, for the messages (``"VGGTConfig"``).
+        aggregator: the trunk's config (``depth``, ``token_dim``, ``image_encoder.patch_size``).
+        out_indices: the tapped layers; ``target_tap`` a position among them.
+        dpt_heads: field name -> DPT-style head config (``dim_in``, ``patch_size``,
+            ``out_channels``), or None for a head left out.
+        camera_head: the camera head's config (``dim_in``), or None.
+
+    Raises:
+        ValueError: naming the field that does not fit.
+    """
+    depth = aggregator.depth
+    if not out_indices or any(not 0 <= i < depth for i in out_indices):
+        raise ValueError(f"{where}.out_indices {out_indices} must lie in 0..{depth - 1}")
+    if list(out_indices) != sorted(set(out_indices)):
+        raise ValueError(f"{where}.out_indices {out_indices} must be strictly increasing")
+    if not 0 <= target_tap < len(out_indices):
+        raise ValueError(f"{where}.target_tap {target_tap} is not a position in out_indices")
+    token_dim = aggregator.token_dim
+    ps = aggregator.image_encoder.patch_size
+    for name, head in dpt_heads.items():
+        if head is None:
+            continue
+        if head.dim_in != token_dim:
+            raise ValueError(f"{where}.{name}.dim_in {head.dim_in} != aggregator token_dim {token_dim}")
+        if head.patch_size != ps:
+            raise ValueError(f"{where}.{name}.patch_size {head.patch_size} != image encoder patch {ps}")
+        if len(head.out_channels) != len(out_indices):
+            raise ValueError(
+                f"{where}.{name}: {len(head.out_channels)} out_channels for {len(out_indices)} taps"
+            )
+    if camera_head is not None and camera_head.dim_in != token_dim:
+        raise ValueError(f"{where}.camera_head.dim_in {camera_head.dim_in} != token_dim {token_dim}")
 
 
 def camera_prediction(pose_enc: torch.Tensor, image_size: tuple[int, int]) -> CameraPrediction:

@@ -21,6 +21,7 @@ from z3d.backbones.base import (
     TokenLayout,
     build_model,
     camera_prediction,
+    check_taps_and_heads,
     scaled_vggt_taps,
 )
 from z3d.backbones.image_encoder import DinoV2Config
@@ -52,35 +53,14 @@ class VGGTConfig:
     camera_head: CameraHeadConfig | None = CameraHeadConfig()
 
     def __post_init__(self) -> None:
-        depth = self.aggregator.depth
-        if not self.out_indices or any(not 0 <= i < depth for i in self.out_indices):
-            raise ValueError(f"VGGTConfig.out_indices {self.out_indices} must lie in 0..{depth - 1}")
-        if list(self.out_indices) != sorted(set(self.out_indices)):
-            raise ValueError(f"VGGTConfig.out_indices {self.out_indices} must be strictly increasing")
-        if not 0 <= self.target_tap < len(self.out_indices):
-            raise ValueError(f"VGGTConfig.target_tap {self.target_tap} is not a position in out_indices")
-        token_dim = self.aggregator.token_dim
-        ps = self.aggregator.image_encoder.patch_size
-        for name in ("depth_head", "point_head"):
-            head = getattr(self, name)
-            if head is None:
-                continue
-            if head.dim_in != token_dim:
-                raise ValueError(
-                    f"VGGTConfig.{name}.dim_in {head.dim_in} != aggregator token_dim {token_dim}"
-                )
-            if head.patch_size != ps:
-                raise ValueError(
-                    f"VGGTConfig.{name}.patch_size {head.patch_size} != image encoder patch {ps}"
-                )
-            if len(head.out_channels) != len(self.out_indices):
-                raise ValueError(
-                    f"VGGTConfig.{name}: {len(head.out_channels)} out_channels for {len(self.out_indices)} taps"
-                )
-        if self.camera_head is not None and self.camera_head.dim_in != token_dim:
-            raise ValueError(
-                f"VGGTConfig.camera_head.dim_in {self.camera_head.dim_in} != token_dim {token_dim}"
-            )
+        check_taps_and_heads(
+            "VGGTConfig",
+            self.aggregator,
+            self.out_indices,
+            self.target_tap,
+            dpt_heads={"depth_head": self.depth_head, "point_head": self.point_head},
+            camera_head=self.camera_head,
+        )
 
 
 @dataclass(frozen=True)
@@ -100,7 +80,40 @@ class VGGTOutput:
     world_points_conf: torch.Tensor | None
 
 
-class VGGT(TokenLayout, nn.Module):
+class VGGTHeads:
+    """The head passes VGGT and WorldMirror share (mixed into both, after :class:`TokenLayout`).
+
+    The camera head reads the camera token of ``tokens.special_tokens`` and refines its pose
+    encoding over iterations; every DPT head reads the patch tokens of all taps, in fp32.
+    """
+
+    def predict_cameras(self, tokens: BackboneTokens) -> CameraPrediction:
+        """Cameras of every frame from the camera token (the camera head's last iteration)."""
+        if self.camera_head is None:
+            raise ValueError(
+                f"{type(self).__name__}.predict_cameras: this model was built without a camera head"
+            )
+        pose_enc = self.camera_head(tokens.special_tokens[:, :, 0].float())[-1]  # [B, S, 9]
+        return camera_prediction(pose_enc, tokens.image_size)
+
+    def _run_heads(
+        self, tokens: BackboneTokens, dpt_heads: Sequence[DPTHead | None]
+    ) -> tuple[tuple[torch.Tensor, ...] | None, list[tuple[torch.Tensor | None, torch.Tensor | None]]]:
+        """``(pose encodings of every camera iteration, [(prediction, confidence) per DPT head])``.
+
+        A head that is None gives None (and ``(None, None)``).
+        """
+        patch_taps = [t.float() for t in tokens.patch_taps()]  # heads run in fp32
+        pose_enc_list = None
+        if self.camera_head is not None:
+            pose_enc_list = tuple(self.camera_head(tokens.special_tokens[:, :, 0].float()))
+        outputs = [
+            head(patch_taps, grid=tokens.grid) if head is not None else (None, None) for head in dpt_heads
+        ]
+        return pose_enc_list, outputs
+
+
+class VGGT(VGGTHeads, TokenLayout, nn.Module):
     """VGGT (Wang et al. 2025), our implementation; implements :class:`TokenBackbone`.
 
     Args:
@@ -129,13 +142,6 @@ class VGGT(TokenLayout, nn.Module):
         """Depth and confidence ``[B, S, H, W]`` from patch tokens at every tap (fp32 head)."""
         return self._decode_depth_with(self.depth_head, patch_taps, grid=grid, head_name="depth head")
 
-    def predict_cameras(self, tokens: BackboneTokens) -> CameraPrediction:
-        """Cameras of every frame from the last layer's camera token."""
-        if self.camera_head is None:
-            raise ValueError("VGGT.predict_cameras: this model was built without a camera head")
-        pose_enc = self.camera_head(tokens.special_tokens[:, :, 0].float())[-1]  # [B, S, 9]
-        return camera_prediction(pose_enc, tokens.image_size)
-
     # -- full forward ------------------------------------------------------------------
     def forward(self, images: torch.Tensor) -> VGGTOutput:
         """Run every head on ``images`` (``[B, S, 3, H, W]`` or ``[S, 3, H, W]``, RGB in [0, 1])."""
@@ -143,21 +149,14 @@ class VGGT(TokenLayout, nn.Module):
             images = images.unsqueeze(0)
         check_shapes(images=(images, "B S 3 H W"))
         tokens = self.encode(images)
-        patch_taps = [t.float() for t in tokens.patch_taps()]  # heads run in fp32
-        pose_enc_list = None
-        if self.camera_head is not None:
-            pose_enc_list = tuple(self.camera_head(tokens.special_tokens[:, :, 0].float()))
-        depth = depth_conf = points = points_conf = None
-        if self.depth_head is not None:
-            depth, depth_conf = self.depth_head(patch_taps, grid=tokens.grid)
-            depth = depth[..., 0]
-        if self.point_head is not None:
-            points, points_conf = self.point_head(patch_taps, grid=tokens.grid)
+        pose_enc_list, ((depth, depth_conf), (points, points_conf)) = self._run_heads(
+            tokens, (self.depth_head, self.point_head)
+        )
         return VGGTOutput(
             tokens=tokens,
             pose_enc=pose_enc_list[-1] if pose_enc_list else None,
             pose_enc_list=pose_enc_list,
-            depth=depth,
+            depth=depth[..., 0] if depth is not None else None,
             depth_conf=depth_conf,
             world_points=points,
             world_points_conf=points_conf,

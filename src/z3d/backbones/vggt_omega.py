@@ -27,6 +27,7 @@ from z3d.backbones.base import (
     TokenLayout,
     build_model,
     camera_prediction,
+    check_taps_and_heads,
     scaled_vggt_taps,
 )
 from z3d.backbones.dinov3 import AxialRotaryEmbedding, DinoV3, DinoV3Config, TableRotary
@@ -204,21 +205,14 @@ class VGGTOmegaConfig:
     camera_head: OmegaCameraHeadConfig | None = OmegaCameraHeadConfig()
 
     def __post_init__(self) -> None:
-        agg, taps, head, where = self.aggregator, self.out_indices, self.dense_head, "VGGTOmegaConfig"
-        if not taps or list(taps) != sorted(set(taps)) or taps[0] < 0 or taps[-1] >= agg.depth:
-            raise ValueError(f"{where}.out_indices {taps} must be increasing layers in 0..{agg.depth - 1}")
-        if not 0 <= self.target_tap < len(taps):
-            raise ValueError(f"{where}.target_tap {self.target_tap} is not a position in out_indices")
-        want = (agg.token_dim, agg.image_encoder.patch_size, len(taps))
-        got = None if head is None else (head.dim_in, head.patch_size, len(head.out_channels))
-        if got is not None and got != want:
-            raise ValueError(
-                f"{where}.dense_head: (dim_in, patch_size, #out_channels) is {got}, expected {want}"
-            )
-        if self.camera_head is not None and self.camera_head.dim_in != agg.token_dim:
-            raise ValueError(
-                f"{where}.camera_head.dim_in {self.camera_head.dim_in} != token_dim {agg.token_dim}"
-            )
+        check_taps_and_heads(
+            "VGGTOmegaConfig",
+            self.aggregator,
+            self.out_indices,
+            self.target_tap,
+            dpt_heads={"dense_head": self.dense_head},
+            camera_head=self.camera_head,
+        )
 
 
 @dataclass(frozen=True)

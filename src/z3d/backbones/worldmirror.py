@@ -24,14 +24,14 @@ from torch import nn
 from z3d.backbones.aggregator import Aggregator, AggregatorConfig, expand_special_tokens
 from z3d.backbones.base import (
     BackboneTokens,
-    CameraPrediction,
     DepthPrediction,
     TokenLayout,
     build_model,
-    camera_prediction,
+    check_taps_and_heads,
     scaled_vggt_taps,
 )
 from z3d.backbones.image_encoder import DinoV2Config
+from z3d.backbones.vggt import VGGTHeads
 from z3d.heads.camera import CameraHead, CameraHeadConfig
 from z3d.heads.dpt import DPTHead, DPTHeadConfig
 from z3d.layers.mlp import Mlp
@@ -313,25 +313,18 @@ class WorldMirrorConfig:
     camera_head: CameraHeadConfig | None = CameraHeadConfig()
 
     def __post_init__(self) -> None:
-        agg, taps, where = self.aggregator, self.out_indices, "WorldMirrorConfig"
-        if agg.aa_block_size != 1:
-            raise ValueError(f"{where}.aggregator.aa_block_size {agg.aa_block_size} must be 1")
-        if not taps or list(taps) != sorted(set(taps)) or taps[0] < 0 or taps[-1] >= agg.depth:
-            raise ValueError(f"{where}.out_indices {taps} must be increasing layers in 0..{agg.depth - 1}")
-        if not 0 <= self.target_tap < len(taps):
-            raise ValueError(f"{where}.target_tap {self.target_tap} is not a position in out_indices")
-        want = (agg.token_dim, agg.image_encoder.patch_size, len(taps))
-        for name in ("depth_head", "point_head", "normal_head"):
-            head = getattr(self, name)
-            got = None if head is None else (head.dim_in, head.patch_size, len(head.out_channels))
-            if got is not None and got != want:
-                raise ValueError(
-                    f"{where}.{name}: (dim_in, patch_size, #out_channels) is {got}, expected {want}"
-                )
-        if self.camera_head is not None and self.camera_head.dim_in != agg.token_dim:
-            raise ValueError(
-                f"{where}.camera_head.dim_in {self.camera_head.dim_in} != token_dim {agg.token_dim}"
-            )
+        check_taps_and_heads(
+            "WorldMirrorConfig",
+            self.aggregator,
+            self.out_indices,
+            self.target_tap,
+            dpt_heads={
+                "depth_head": self.depth_head,
+                "point_head": self.point_head,
+                "normal_head": self.normal_head,
+            },
+            camera_head=self.camera_head,
+        )
 
 
 @dataclass(frozen=True)
@@ -353,7 +346,7 @@ class WorldMirrorOutput:
     normals_conf: torch.Tensor | None
 
 
-class WorldMirror(TokenLayout, nn.Module):
+class WorldMirror(VGGTHeads, TokenLayout, nn.Module):
     """WorldMirror, our implementation; implements :class:`z3d.backbones.base.TokenBackbone`.
 
     Args:
@@ -396,31 +389,16 @@ class WorldMirror(TokenLayout, nn.Module):
         """Depth and confidence ``[B, S, H, W]`` from patch tokens at every tap (fp32 head)."""
         return self._decode_depth_with(self.depth_head, patch_taps, grid=grid, head_name="depth head")
 
-    def predict_cameras(self, tokens: BackboneTokens) -> CameraPrediction:
-        """Cameras of every frame from the last tap's camera token."""
-        if self.camera_head is None:
-            raise ValueError("WorldMirror.predict_cameras: this model was built without a camera head")
-        pose_enc = self.camera_head(tokens.special_tokens[:, :, 0].float())[-1]  # [B, S, 9]
-        return camera_prediction(pose_enc, tokens.image_size)
-
     # -- full forward ------------------------------------------------------------------
     def forward(self, images: torch.Tensor, *, priors: WorldMirrorPriors | None = None) -> WorldMirrorOutput:
         """Run every head on ``images`` (``[B, S, 3, H, W]`` or ``[S, 3, H, W]``, RGB in [0, 1])."""
         if images.dim() == 4:
             images = images.unsqueeze(0)
         check_shapes(images=(images, "B S 3 H W"))
-        tokens = self.encode(images, priors=priors)
-        patch_taps = [t.float() for t in tokens.patch_taps()]  # heads run in fp32
-        pose_enc_list = None
-        if self.camera_head is not None:
-            pose_enc_list = tuple(self.camera_head(tokens.special_tokens[:, :, 0].float()))
-
-        def run(head: DPTHead | None) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-            return head(patch_taps, grid=tokens.grid) if head is not None else (None, None)
-
-        depth, depth_conf = run(self.depth_head)
-        points, points_conf = run(self.point_head)
-        normals, normals_conf = run(self.normal_head)
+        tokens = self.encode(images, priors=priors)  # special tokens from the last tap
+        pose_enc_list, ((depth, depth_conf), (points, points_conf), (normals, normals_conf)) = (
+            self._run_heads(tokens, (self.depth_head, self.point_head, self.normal_head))
+        )
         return WorldMirrorOutput(
             tokens=tokens,
             pose_enc=pose_enc_list[-1] if pose_enc_list else None,
