@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import torch
 from torch import nn
@@ -96,21 +97,28 @@ class VGGTHeads:
         pose_enc = self.camera_head(tokens.special_tokens[:, :, 0].float())[-1]  # [B, S, 9]
         return camera_prediction(pose_enc, tokens.image_size)
 
-    def _run_heads(
-        self, tokens: BackboneTokens, dpt_heads: Sequence[DPTHead | None]
-    ) -> tuple[tuple[torch.Tensor, ...] | None, list[tuple[torch.Tensor | None, torch.Tensor | None]]]:
-        """``(pose encodings of every camera iteration, [(prediction, confidence) per DPT head])``.
+    def _head_outputs(self, tokens: BackboneTokens, **extra_heads: DPTHead | None) -> dict[str, Any]:
+        """Every head's prediction, as the fields of the model's output (None for a head left out).
 
-        A head that is None gives None (and ``(None, None)``).
+        ``pose_enc`` / ``pose_enc_list`` (the last and every camera iteration), ``depth`` /
+        ``depth_conf``, ``world_points`` / ``world_points_conf``, and ``name`` / ``name_conf``
+        for each of ``extra_heads``.
         """
         patch_taps = [t.float() for t in tokens.patch_taps()]  # heads run in fp32
         pose_enc_list = None
         if self.camera_head is not None:
             pose_enc_list = tuple(self.camera_head(tokens.special_tokens[:, :, 0].float()))
-        outputs = [
-            head(patch_taps, grid=tokens.grid) if head is not None else (None, None) for head in dpt_heads
-        ]
-        return pose_enc_list, outputs
+        fields: dict[str, Any] = {
+            "pose_enc": pose_enc_list[-1] if pose_enc_list else None,
+            "pose_enc_list": pose_enc_list,
+        }
+        heads = {"depth": self.depth_head, "world_points": self.point_head, **extra_heads}
+        for name, head in heads.items():
+            pred, conf = head(patch_taps, grid=tokens.grid) if head is not None else (None, None)
+            fields[name], fields[f"{name}_conf"] = pred, conf
+        if fields["depth"] is not None:
+            fields["depth"] = fields["depth"][..., 0]
+        return fields
 
 
 class VGGT(VGGTHeads, TokenLayout, nn.Module):
@@ -149,18 +157,7 @@ class VGGT(VGGTHeads, TokenLayout, nn.Module):
             images = images.unsqueeze(0)
         check_shapes(images=(images, "B S 3 H W"))
         tokens = self.encode(images)
-        pose_enc_list, ((depth, depth_conf), (points, points_conf)) = self._run_heads(
-            tokens, (self.depth_head, self.point_head)
-        )
-        return VGGTOutput(
-            tokens=tokens,
-            pose_enc=pose_enc_list[-1] if pose_enc_list else None,
-            pose_enc_list=pose_enc_list,
-            depth=depth[..., 0] if depth is not None else None,
-            depth_conf=depth_conf,
-            world_points=points,
-            world_points_conf=points_conf,
-        )
+        return VGGTOutput(tokens=tokens, **self._head_outputs(tokens))
 
 
 # -- presets -------------------------------------------------------------------------------

@@ -396,20 +396,7 @@ class WorldMirror(VGGTHeads, TokenLayout, nn.Module):
             images = images.unsqueeze(0)
         check_shapes(images=(images, "B S 3 H W"))
         tokens = self.encode(images, priors=priors)  # special tokens from the last tap
-        pose_enc_list, ((depth, depth_conf), (points, points_conf), (normals, normals_conf)) = (
-            self._run_heads(tokens, (self.depth_head, self.point_head, self.normal_head))
-        )
-        return WorldMirrorOutput(
-            tokens=tokens,
-            pose_enc=pose_enc_list[-1] if pose_enc_list else None,
-            pose_enc_list=pose_enc_list,
-            depth=depth[..., 0] if depth is not None else None,
-            depth_conf=depth_conf,
-            world_points=points,
-            world_points_conf=points_conf,
-            normals=normals,
-            normals_conf=normals_conf,
-        )
+        return WorldMirrorOutput(tokens=tokens, **self._head_outputs(tokens, normals=self.normal_head))
 
 
 # -- presets -------------------------------------------------------------------------------
