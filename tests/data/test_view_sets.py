@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from z3d.data.sample import Views
+from z3d.data.sample import stack_views
 from z3d.data.view_sets import ViewSetDataset, normalize_to_first_view
 from z3d.geometry.cameras import invert_rigid
 from z3d.geometry.projection import unproject_depth
@@ -21,16 +21,6 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 @pytest.fixture(scope="module")
 def world(box_world: Path) -> Path:
     return box_world
-
-
-def _batched(views: list[Views]) -> Views:
-    return Views(
-        images=torch.stack([v.images for v in views]),
-        depth=torch.stack([v.depth for v in views]),
-        valid=torch.stack([v.valid for v in views]),
-        K=torch.stack([v.K for v in views]),
-        cam_from_world=torch.stack([v.cam_from_world for v in views]),
-    )
 
 
 def test_view_sets(world):
@@ -52,7 +42,7 @@ def test_view_sets(world):
 
 def test_normalize_to_first_view(world):
     ds = ViewSetDataset(world, "train", num_views=3)
-    batch = normalize_to_first_view(_batched([ds[0], ds[8]]))
+    batch = normalize_to_first_view(stack_views([ds[0], ds[8]]))
     # The first camera is the identity pose: zero translation, quaternion (0, 0, 0, 1).
     torch.testing.assert_close(
         batch.pose_enc[:, 0, :7], torch.tensor([0.0] * 6 + [1.0]).expand(2, 7), atol=1e-5, rtol=0

@@ -132,7 +132,15 @@ def _pad_layers(ldi: torch.Tensor, num_layers: int) -> torch.Tensor:
     return F.pad(ldi, (0, 0, 0, 0, 0, num_layers - ldi.shape[1]))
 
 
-def _stack_views(items: Sequence[Views], name: str) -> Views:
+def stack_views(items: Sequence[Views], name: str = "views") -> Views:
+    """Stack unbatched views along a new batch dimension; LDI only when every item has it.
+
+    Raises:
+        ValueError: items of different shapes (naming ``name`` and the field).
+
+    Shapes:
+        B items of [S, ...] -> [B, S, ...].
+    """
     for key in ("images", "depth", "valid", "K", "cam_from_world"):
         shapes = {tuple(getattr(v, key).shape) for v in items}
         if len(shapes) > 1:
@@ -166,7 +174,7 @@ def collate(samples: Sequence[Z3DSample]) -> Z3DSample:
     if any(s.is_batched for s in samples):
         raise ValueError("samples: collate expects unbatched samples")
     return Z3DSample(
-        sources=_stack_views([s.sources for s in samples], "sources"),
-        targets=_stack_views([s.targets for s in samples], "targets"),
+        sources=stack_views([s.sources for s in samples], "sources"),
+        targets=stack_views([s.targets for s in samples], "targets"),
         meta=tuple(dict(s.meta) for s in samples),  # type: ignore[arg-type]
     )

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from z3d.data.sample import Views
+from z3d.data.sample import stack_views
 from z3d.data.view_sets import ViewSetDataset, normalize_to_first_view
 from z3d.eval.metrics.depth import evaluate_depth
 from z3d.eval.metrics.names import ABS_REL, DELTA1, DELTA2
@@ -135,14 +135,7 @@ def evaluate_backbone(
     }
     for b in range(0, len(indices), c.batch_size):
         items = [dataset[i] for i in indices[b : b + c.batch_size]]
-        views = Views(
-            images=torch.stack([v.images for v in items]),  # [B, S, 3, H, W]
-            depth=torch.stack([v.depth for v in items]),  # [B, S, H, W]
-            valid=torch.stack([v.valid for v in items]),  # [B, S, H, W]
-            K=torch.stack([v.K for v in items]),  # [B, S, 3, 3]
-            cam_from_world=torch.stack([v.cam_from_world for v in items]),  # [B, S, 4, 4]
-        )
-        batch = normalize_to_first_view(views)
+        batch = normalize_to_first_view(stack_views(items))  # [B, S, ...]
         out = model(batch.images.to(device))
         metrics = evaluate_depth(out.depth.float().cpu(), batch.depth, batch.valid)
         sums[ABS_REL] += metrics[ABS_REL].flatten().tolist()

@@ -25,7 +25,7 @@ from torch import nn
 from torch.utils.data import Dataset
 
 from z3d.backbones.vggt import VGGT, VGGTConfig, vggt_toy_config
-from z3d.data.sample import Views
+from z3d.data.sample import Views, stack_views
 from z3d.data.view_sets import BackboneBatch, ViewSetDataset, normalize_to_first_view
 from z3d.losses.camera import CameraLossConfig, camera_loss
 from z3d.losses.depth import ConfidenceLossConfig, depth_loss
@@ -183,14 +183,7 @@ class BackboneTask:
         positions = tuple(int(p) for _, p in items)
         num_views = self.num_views_for(min(positions))
         views = [_truncate_views(v, num_views) for v, _ in items]
-        stacked = Views(
-            images=torch.stack([v.images for v in views]),  # [B, S, 3, H, W]
-            depth=torch.stack([v.depth for v in views]),  # [B, S, H, W]
-            valid=torch.stack([v.valid for v in views]),  # [B, S, H, W]
-            K=torch.stack([v.K for v in views]),  # [B, S, 3, 3]
-            cam_from_world=torch.stack([v.cam_from_world for v in views]),  # [B, S, 4, 4]
-        )
-        return normalize_to_first_view(stacked, positions=positions)
+        return normalize_to_first_view(stack_views(views), positions=positions)  # [B, S, ...]
 
     def loss(
         self, model: nn.Module, batch: BackboneBatch, *, seed: int

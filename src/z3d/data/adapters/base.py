@@ -17,7 +17,7 @@ from __future__ import annotations
 import abc
 import json
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Literal
@@ -410,6 +410,17 @@ def clean_depth(
 
 
 # --------------------------------------------------------------------------- file readers
+
+
+def scene_dirs_holding(
+    src: Path, *, files: Sequence[str] = (), dirs: Sequence[str] = (), pattern: str = "*"
+) -> list[str]:
+    """Names of the directories under ``src`` matching ``pattern`` that hold all ``files`` and ``dirs``, sorted."""
+    return sorted(
+        p.name
+        for p in src.glob(pattern)
+        if all((p / f).is_file() for f in files) and all((p / d).is_dir() for d in dirs)
+    )
 
 
 def require_file(path: Path) -> Path:

@@ -34,6 +34,7 @@ from z3d.data.adapters.base import (
     read_rgb,
     require_file,
     rigid_transform,
+    scene_dirs_holding,
 )
 
 MASK_EROSION_PX = 10
@@ -94,7 +95,7 @@ class DTUAdapter(Adapter):
     )
 
     def list_scenes(self, src: Path, *, split: Split) -> list[str]:
-        return sorted(p.name for p in src.glob("scan*") if (p / "cams").is_dir() and (p / "images").is_dir())
+        return scene_dirs_holding(src, dirs=("cams", "images"), pattern="scan*")
 
     def scene_meta(self, src: Path, scene_id: str) -> dict[str, Any]:
         masked = (src / scene_id / "binary_masks").is_dir()

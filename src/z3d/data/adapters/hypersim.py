@@ -50,6 +50,7 @@ from z3d.data.adapters.base import (
     read_h5,
     read_rgb,
     require_file,
+    scene_dirs_holding,
     world_from_cam_opengl_to_opencv,
 )
 
@@ -138,7 +139,7 @@ class HypersimAdapter(Adapter):
         return self._global_csv(src / SPLIT_CSV)
 
     def list_scenes(self, src: Path, *, split: Split) -> list[str]:
-        scenes = sorted(p.name for p in src.glob("ai_*_*") if (p / "images").is_dir())
+        scenes = scene_dirs_holding(src, dirs=("images",), pattern="ai_*_*")
         rows = self._split_rows(src)
         if rows is not None:
             part = raw_partition(split)

@@ -32,6 +32,7 @@ from z3d.data.adapters.base import (
     read_png16,
     read_rgb,
     require_file,
+    scene_dirs_holding,
     world_from_cam_opengl_to_opencv,
 )
 
@@ -77,9 +78,7 @@ class NRGBDAdapter(Adapter):
     )
 
     def list_scenes(self, src: Path, *, split: Split) -> list[str]:
-        return sorted(
-            p.name for p in src.iterdir() if (p / "poses.txt").is_file() and (p / "images").is_dir()
-        )
+        return scene_dirs_holding(src, files=("poses.txt",), dirs=("images",))
 
     def list_views(self, src: Path, scene_id: str) -> list[ViewRecord]:
         scene_dir = src / scene_id

@@ -35,6 +35,7 @@ from z3d.data.adapters.base import (
     read_matrix_rows,
     read_png16,
     read_rgb,
+    scene_dirs_holding,
 )
 
 _FRAME = re.compile(r"^frame(\d+)\.(jpg|png)$")
@@ -81,9 +82,7 @@ class ReplicaAdapter(Adapter):
     )
 
     def list_scenes(self, src: Path, *, split: Split) -> list[str]:
-        return sorted(
-            p.name for p in src.iterdir() if (p / "traj.txt").is_file() and (p / "results").is_dir()
-        )
+        return scene_dirs_holding(src, files=("traj.txt",), dirs=("results",))
 
     def _camera(self, src: Path, scene_id: str) -> ReplicaCamera:
         for path in (src / scene_id / "cam_params.json", src / "cam_params.json"):

@@ -35,6 +35,7 @@ from z3d.data.adapters.base import (
     read_json,
     read_png16,
     read_rgb,
+    scene_dirs_holding,
     world_from_cam_opengl_to_opencv,
 )
 
@@ -79,7 +80,7 @@ class TaskonomyAdapter(Adapter):
     def list_scenes(self, src: Path, *, split: Split) -> list[str]:
         if (src / "point_info" / "taskonomy").is_dir():
             return sorted(p.name for p in (src / "point_info" / "taskonomy").iterdir() if p.is_dir())
-        return sorted(p.name for p in src.iterdir() if all((p / d).is_dir() for d in _DOMAINS))
+        return scene_dirs_holding(src, dirs=_DOMAINS)
 
     def list_views(self, src: Path, scene_id: str) -> list[ViewRecord]:
         dirs = self._domain_dirs(src, scene_id)
