@@ -78,18 +78,7 @@ class OmegaDenseHead(DPTHead):
     def _forward_frames(self, taps: Sequence[torch.Tensor], h: int, w: int) -> torch.Tensor:
         """``taps``: 4 x [N, h*w, dim_in] -> pre-activation ``[N, output_dim, H, W]``."""
         image_hw = (h * self.config.patch_size, w * self.config.patch_size)
-        feats = []
-        for k, tokens in enumerate(taps):
-            x = self.norm(tokens)  # [N, h*w, dim_in]
-            x = x.permute(0, 2, 1).reshape(x.shape[0], x.shape[-1], h, w)  # [N, dim_in, h, w]
-            x = self._add_pos(self.projects[k](x), image_hw)  # [N, oc_k, h, w]
-            feats.append(self.resize_layers[k](x))  # 4h, 2h, h, h/2
-        s = self.scratch
-        l1, l2, l3, l4 = (getattr(s, f"layer{i + 1}_rn")(f) for i, f in enumerate(feats))
-        out = s.refinenet4(l4, size=l3.shape[2:])
-        out = s.refinenet3(out, l3, size=l2.shape[2:])
-        out = s.refinenet2(out, l2, size=l1.shape[2:])
-        out = s.refinenet1(out, l1, size=l1.shape[2:])  # no x2 upsample: [N, F, 4h, 4w]
+        out = self._fused_features(taps, h, w, image_hw=image_hw, upsample_last=False)  # [N, F, 4h, 4w]
         r = self.upsample_factor
         pred = F.pixel_shuffle(self.proj(out), r)  # [N, output_dim - 1, H, W]
         conf = F.pixel_shuffle(self.proj_conf(out), r)  # [N, 1, H, W]

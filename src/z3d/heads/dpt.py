@@ -177,10 +177,14 @@ class DPTHead(nn.Module):
         emb = uv_pos_embed(x.shape[-2], x.shape[-1], x.shape[1], W / H, device=x.device, dtype=x.dtype)
         return x + 0.1 * emb[None]
 
-    def _forward_frames(self, taps: Sequence[torch.Tensor], h: int, w: int) -> torch.Tensor:
-        """``taps``: 4 x [N, h*w, dim_in] -> pre-activation ``[N, output_dim, H, W]``."""
-        ps = self.config.patch_size
-        image_hw = (h * ps, w * ps)
+    def _fused_features(
+        self, taps: Sequence[torch.Tensor], h: int, w: int, *, image_hw: tuple[int, int], upsample_last: bool
+    ) -> torch.Tensor:
+        """``taps``: 4 x [N, h*w, dim_in] -> the fused feature map ``[N, F, 8h, 8w]``.
+
+        The last fusion block upsamples x2 (DPT); with ``upsample_last=False`` it keeps the finest
+        tap's size, ``[N, F, 4h, 4w]`` (VGGT-Ω's pixel-shuffle head).
+        """
         feats = []
         for k, tokens in enumerate(taps):
             x = self.norm(tokens)  # [N, h*w, dim_in]
@@ -192,7 +196,14 @@ class DPTHead(nn.Module):
         out = s.refinenet4(l4, size=l3.shape[2:])
         out = s.refinenet3(out, l3, size=l2.shape[2:])
         out = s.refinenet2(out, l2, size=l1.shape[2:])
-        out = s.refinenet1(out, l1)  # [N, F, 8h, 8w]
+        return s.refinenet1(out, l1, size=None if upsample_last else l1.shape[2:])  # [N, F, 8h or 4h, ...]
+
+    def _forward_frames(self, taps: Sequence[torch.Tensor], h: int, w: int) -> torch.Tensor:
+        """``taps``: 4 x [N, h*w, dim_in] -> pre-activation ``[N, output_dim, H, W]``."""
+        ps = self.config.patch_size
+        image_hw = (h * ps, w * ps)
+        out = self._fused_features(taps, h, w, image_hw=image_hw, upsample_last=True)  # [N, F, 8h, 8w]
+        s = self.scratch
         out = s.output_conv1(out)  # [N, F/2, 8h, 8w]
         out = F.interpolate(out, size=image_hw, mode="bilinear", align_corners=True)  # [N, F/2, H, W]
         out = self._add_pos(out, image_hw)
