@@ -25,7 +25,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import typer
-import typer._click as click
 
 __all__ = ["EXAMPLES", "Resolved", "iter_commands", "option_names", "render", "resolve"]
 
@@ -82,6 +81,11 @@ def _root(app: typer.Typer | None = None) -> Any:
     return _default_root() if app is None else typer.main.get_command(app)
 
 
+def _context(command: Any, *, info_name: str, parent: Any = None) -> Any:
+    # The command's own context class: typer's vendored click or click itself, by typer version.
+    return command.context_class(command, parent=parent, info_name=info_name)
+
+
 def _is_group(command: Any) -> bool:
     return hasattr(command, "list_commands")
 
@@ -97,9 +101,9 @@ def iter_commands(app: typer.Typer | None = None) -> Iterator[tuple[tuple[str, .
             for name in sorted(command.list_commands(ctx)):
                 sub = command.get_command(ctx, name)
                 if sub is not None and not sub.hidden:
-                    yield from walk(sub, (*words, name), click.Context(sub, parent=ctx, info_name=name))
+                    yield from walk(sub, (*words, name), _context(sub, parent=ctx, info_name=name))
 
-    yield from walk(root, (), click.Context(root, info_name="z3d"))
+    yield from walk(root, (), _context(root, info_name="z3d"))
 
 
 def option_names(command: Any) -> set[str]:
@@ -132,7 +136,7 @@ def resolve(line: str, app: typer.Typer | None = None) -> Resolved:
     if not tokens or tokens[0] != "z3d":
         raise ValueError(f"{line!r}: not a z3d command line")
     command = _root(app)
-    ctx = click.Context(command, info_name="z3d")
+    ctx = _context(command, info_name="z3d")
     words: list[str] = []
     rest = tokens[1:]
     while _is_group(command) and rest and not rest[0].startswith("-"):
@@ -140,7 +144,7 @@ def resolve(line: str, app: typer.Typer | None = None) -> Resolved:
         if sub is None:
             break
         words.append(rest.pop(0))
-        command, ctx = sub, click.Context(sub, parent=ctx, info_name=words[-1])
+        command, ctx = sub, _context(sub, parent=ctx, info_name=words[-1])
     if not words and rest and not rest[0].startswith("-"):
         raise ValueError(f"{line!r}: z3d has no command {rest[0]!r}")
     if _is_group(command) and not command.params and rest and not rest[0].startswith("-"):
