@@ -266,3 +266,17 @@ def test_readme_is_a_front_door():
     ):
         assert command in text, command
     assert "docs/images/demo_qualitative_2to4.png" in text
+
+
+def test_source_files_name_existing_pages():
+    """Docstrings and comments that send the reader to ``docs/<page>.md`` name a page that exists."""
+    pattern = re.compile(r"\bdocs/([\w-]+\.(?:md|sh))\b")
+    files = [*(ROOT / "src" / "z3d").rglob("*.py"), *(ROOT / "benchmarks").glob("*.py")]
+    missing = [
+        f"{_rel(p)}:{n}: docs/{page}"
+        for p in files
+        for n, line in enumerate(p.read_text(encoding="utf-8").splitlines(), start=1)
+        for page in pattern.findall(line)
+        if not (ROOT / "docs" / page).is_file()
+    ]
+    assert not missing, "references to pages that do not exist:\n" + "\n".join(missing)

@@ -2,7 +2,7 @@
 
     z3d predict --images a.jpg b.jpg --targets targets.json --checkpoint RUN/model --out OUT
 
-``--targets`` is one of (see ``docs/z3d.md``):
+``--targets`` is one of (see ``docs/predict.md``):
 
 * z3d JSON: a list of targets, or ``{"targets": [...], "sources": [...], "metric_scale": s}``;
   a target is ``{"name", "cam_from_world" (4x4, OpenCV world->camera), "K" (3x3 pixels,

@@ -315,7 +315,7 @@ def dd_toy(*, token_dim: int = 192) -> DDTrainConfig:
 
     The DiT is Z3D's toy denoiser (``z3d_toy_stage1``: width = the toy backbone's token dim,
     4 blocks, 4 heads) fed 196-channel depth patches; EMA 0.998 as Z3D's toy presets.
-    Sized for well under 45 min on 2 CPU cores (see docs/baselines.md for the throughput).
+    Sized for well under 45 min on 2 CPU cores (see docs/training.md for the throughput).
     """
     return DDTrainConfig(
         model=DepthDiffusionConfig(

@@ -124,7 +124,7 @@ def lvsm_toy() -> LVSMTrainConfig:
 
     14-px patches (8 x 8 tokens per view, the 3DFM's grid; LVSM's 8-px patches cost 4x more
     on a CPU), width 192, 6 blocks; pixel MSE + 0.5 x gradient L1. Sized for about 45 min on
-    2 CPU cores (see docs/baselines.md for the throughput).
+    2 CPU cores (see docs/training.md for the throughput).
     """
     return LVSMTrainConfig(
         model=LVSMConfig(patch_size=14, width=192, depth=6, num_heads=4),

@@ -3,7 +3,7 @@
 ``ADAPTERS`` maps the dataset names accepted by ``z3d data convert NAME`` to adapter classes;
 :func:`convert_dataset` converts every scene of one split and writes it with
 :func:`z3d.data.scene.write_scene`. The layouts each adapter expects are described in its
-module docstring and in ``docs/adapters.md``.
+module docstring and in ``docs/data.md``.
 """
 
 from __future__ import annotations
@@ -66,7 +66,7 @@ def convert_dataset(
 
     Args:
         name: Dataset name (a key of ``ADAPTERS``).
-        src: Root of the raw dataset, laid out as the dataset ships it (see docs/adapters.md).
+        src: Root of the raw dataset, laid out as the dataset ships it (see docs/data.md).
         out: Output root; each scene goes to ``out/<split>/<dataset>_<scene id>/``.
         split: Output split (``train``, ``test`` or ``ood``; default: the dataset's own, ``train``
             for MegaDepth, Hypersim, Taskonomy, Replica and HM3D, ``ood`` for DTU, 7-Scenes and
