@@ -9,6 +9,7 @@ what. Relative imports are resolved against the importing module.
 from __future__ import annotations
 
 import ast
+import re
 import sys
 from pathlib import Path
 
@@ -139,3 +140,12 @@ def test_a_lazy_upward_import_is_caught(tmp_path, monkeypatch):
     monkeypatch.setattr(module, "SRC", fake)
     monkeypatch.setattr(module, "LAYER_OF", {"train": 6, "eval": 6})
     assert [p for p in _violations() if "eval/mod.py:2" in p]
+
+
+def test_docs_table_matches_the_layers():
+    """docs/architecture.md's table and LAYERS name the same parts in the same layers."""
+    table = (SRC.parents[1] / "docs" / "architecture.md").read_text(encoding="utf-8")
+    documented = {}
+    for match in re.finditer(r"^\| (\d+) \| ([^|]+) \|", table, re.MULTILINE):
+        documented[int(match.group(1))] = tuple(sorted(re.findall(r"`(\w+)`", match.group(2))))
+    assert documented == {level: tuple(sorted(parts)) for level, parts in enumerate(LAYERS)}
