@@ -29,8 +29,10 @@ import typer
 __all__ = ["EXAMPLES", "Resolved", "iter_commands", "option_names", "render", "resolve"]
 
 # One example per command, keyed by the words after `z3d`. Paths are relative to the repository.
+# A key whose command does not exist (yet) is unused.
 EXAMPLES: dict[str, str] = {
     "analyze layers": "z3d analyze layers --backbone src/z3d/assets/toy/backbone --data data/toy112 --out runs/layers",
+    "analyze z3d": "z3d analyze z3d --checkpoint toy --data data/toy112 --out runs/z3d_diagnostics",
     "bundle": (
         "z3d bundle --out runs/bundle --backbone data/checkpoints/vggt_1b --z3d-1to1 runs/vggt1b_s1/model "
         "--z3d-2to4 runs/vggt1b_s2/model"
@@ -65,6 +67,7 @@ EXAMPLES: dict[str, str] = {
         "z3d train z3d --config toy --stage 1 --backbone data/checkpoints/backbone_toy_v2 --data data/toy112 "
         "--out runs/z3d_s1"
     ),
+    "view": "z3d view --model toy --samples 4",
     "world contact-sheet": "z3d world contact-sheet --root data/world --out sheet.png",
     "world generate": "z3d world generate --out data/world --scenes 20 --views 24 --res 112 --seed 0 --split train",
 }
