@@ -8,14 +8,23 @@ everyone else); which of those taps Z3D diffuses is ``target_tap`` (DECISIONS §
 from __future__ import annotations
 
 from collections.abc import Sequence
-from contextlib import nullcontext
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import torch
 from torch import nn
 
 from z3d.backbones.aggregator import Aggregator, AggregatorConfig
-from z3d.backbones.base import BackboneTokens, CameraPrediction, DepthPrediction, TokenLayout
+from z3d.backbones.base import (
+    BackboneTokens,
+    CameraPrediction,
+    DepthPrediction,
+    TokenLayout,
+    build_model,
+    camera_prediction,
+    check_taps_and_heads,
+    scaled_vggt_taps,
+)
 from z3d.backbones.image_encoder import DinoV2Config
 from z3d.heads.camera import CameraHead, CameraHeadConfig
 from z3d.heads.dpt import DPTHead, DPTHeadConfig
@@ -45,35 +54,14 @@ class VGGTConfig:
     camera_head: CameraHeadConfig | None = CameraHeadConfig()
 
     def __post_init__(self) -> None:
-        depth = self.aggregator.depth
-        if not self.out_indices or any(not 0 <= i < depth for i in self.out_indices):
-            raise ValueError(f"VGGTConfig.out_indices {self.out_indices} must lie in 0..{depth - 1}")
-        if list(self.out_indices) != sorted(set(self.out_indices)):
-            raise ValueError(f"VGGTConfig.out_indices {self.out_indices} must be strictly increasing")
-        if not 0 <= self.target_tap < len(self.out_indices):
-            raise ValueError(f"VGGTConfig.target_tap {self.target_tap} is not a position in out_indices")
-        token_dim = self.aggregator.token_dim
-        ps = self.aggregator.image_encoder.patch_size
-        for name in ("depth_head", "point_head"):
-            head = getattr(self, name)
-            if head is None:
-                continue
-            if head.dim_in != token_dim:
-                raise ValueError(
-                    f"VGGTConfig.{name}.dim_in {head.dim_in} != aggregator token_dim {token_dim}"
-                )
-            if head.patch_size != ps:
-                raise ValueError(
-                    f"VGGTConfig.{name}.patch_size {head.patch_size} != image encoder patch {ps}"
-                )
-            if len(head.out_channels) != len(self.out_indices):
-                raise ValueError(
-                    f"VGGTConfig.{name}: {len(head.out_channels)} out_channels for {len(self.out_indices)} taps"
-                )
-        if self.camera_head is not None and self.camera_head.dim_in != token_dim:
-            raise ValueError(
-                f"VGGTConfig.camera_head.dim_in {self.camera_head.dim_in} != token_dim {token_dim}"
-            )
+        check_taps_and_heads(
+            "VGGTConfig",
+            self.aggregator,
+            self.out_indices,
+            self.target_tap,
+            dpt_heads={"depth_head": self.depth_head, "point_head": self.point_head},
+            camera_head=self.camera_head,
+        )
 
 
 @dataclass(frozen=True)
@@ -93,7 +81,47 @@ class VGGTOutput:
     world_points_conf: torch.Tensor | None
 
 
-class VGGT(TokenLayout, nn.Module):
+class VGGTHeads:
+    """The head passes VGGT and WorldMirror share (mixed into both, after :class:`TokenLayout`).
+
+    The camera head reads the camera token of ``tokens.special_tokens`` and refines its pose
+    encoding over iterations; every DPT head reads the patch tokens of all taps, in fp32.
+    """
+
+    def predict_cameras(self, tokens: BackboneTokens) -> CameraPrediction:
+        """Cameras of every frame from the camera token (the camera head's last iteration)."""
+        if self.camera_head is None:
+            raise ValueError(
+                f"{type(self).__name__}.predict_cameras: this model was built without a camera head"
+            )
+        pose_enc = self.camera_head(tokens.special_tokens[:, :, 0].float())[-1]  # [B, S, 9]
+        return camera_prediction(pose_enc, tokens.image_size)
+
+    def _head_outputs(self, tokens: BackboneTokens, **extra_heads: DPTHead | None) -> dict[str, Any]:
+        """Every head's prediction, as the fields of the model's output (None for a head left out).
+
+        ``pose_enc`` / ``pose_enc_list`` (the last and every camera iteration), ``depth`` /
+        ``depth_conf``, ``world_points`` / ``world_points_conf``, and ``name`` / ``name_conf``
+        for each of ``extra_heads``.
+        """
+        patch_taps = [t.float() for t in tokens.patch_taps()]  # heads run in fp32
+        pose_enc_list = None
+        if self.camera_head is not None:
+            pose_enc_list = tuple(self.camera_head(tokens.special_tokens[:, :, 0].float()))
+        fields: dict[str, Any] = {
+            "pose_enc": pose_enc_list[-1] if pose_enc_list else None,
+            "pose_enc_list": pose_enc_list,
+        }
+        heads = {"depth": self.depth_head, "world_points": self.point_head, **extra_heads}
+        for name, head in heads.items():
+            pred, conf = head(patch_taps, grid=tokens.grid) if head is not None else (None, None)
+            fields[name], fields[f"{name}_conf"] = pred, conf
+        if fields["depth"] is not None:
+            fields["depth"] = fields["depth"][..., 0]
+        return fields
+
+
+class VGGT(VGGTHeads, TokenLayout, nn.Module):
     """VGGT (Wang et al. 2025), our implementation; implements :class:`TokenBackbone`.
 
     Args:
@@ -111,35 +139,16 @@ class VGGT(TokenLayout, nn.Module):
     def encode(self, images: torch.Tensor, *, return_all_layers: bool = False) -> BackboneTokens:
         """Images ``[B, S, 3, H, W]`` in [0, 1] -> tokens at the DPT taps."""
         layers = self.aggregator(images)
-        H, W = images.shape[-2:]
-        ps = self.patch_size
-        return BackboneTokens(
-            taps=tuple(layers[i] for i in self.tap_layers),
-            tap_layers=self.tap_layers,
-            patch_start_idx=self.patch_start_idx,
-            grid=(H // ps, W // ps),
-            image_size=(H, W),
-            special_tokens=layers[-1][:, :, : self.patch_start_idx],
+        return self._backbone_tokens(
+            images,
+            tuple(layers[i] for i in self.tap_layers),
+            special_from=layers[-1],
             all_layers=tuple(layers) if return_all_layers else None,
         )
 
     def decode_depth(self, patch_taps: Sequence[torch.Tensor], *, grid: tuple[int, int]) -> DepthPrediction:
         """Depth and confidence ``[B, S, H, W]`` from patch tokens at every tap (fp32 head)."""
-        if self.depth_head is None:
-            raise ValueError("VGGT.decode_depth: this model was built without a depth head")
-        depth, conf = self.depth_head([t.float() for t in patch_taps], grid=grid)
-        return DepthPrediction(depth=depth[..., 0], conf=conf)
-
-    def predict_cameras(self, tokens: BackboneTokens) -> CameraPrediction:
-        """Cameras of every frame from the last layer's camera token."""
-        from z3d.geometry.cameras import to_homogeneous
-        from z3d.geometry.pose_encoding import pose_encoding_to_extri_intri
-
-        if self.camera_head is None:
-            raise ValueError("VGGT.predict_cameras: this model was built without a camera head")
-        pose_enc = self.camera_head(tokens.special_tokens[:, :, 0].float())[-1]  # [B, S, 9]
-        cam_from_world, K = pose_encoding_to_extri_intri(pose_enc, tokens.image_size)
-        return CameraPrediction(pose_enc=pose_enc, cam_from_world=to_homogeneous(cam_from_world), K=K)
+        return self._decode_depth_with(self.depth_head, patch_taps, grid=grid, head_name="depth head")
 
     # -- full forward ------------------------------------------------------------------
     def forward(self, images: torch.Tensor) -> VGGTOutput:
@@ -148,25 +157,7 @@ class VGGT(TokenLayout, nn.Module):
             images = images.unsqueeze(0)
         check_shapes(images=(images, "B S 3 H W"))
         tokens = self.encode(images)
-        patch_taps = [t.float() for t in tokens.patch_taps()]  # heads run in fp32
-        pose_enc_list = None
-        if self.camera_head is not None:
-            pose_enc_list = tuple(self.camera_head(tokens.special_tokens[:, :, 0].float()))
-        depth = depth_conf = points = points_conf = None
-        if self.depth_head is not None:
-            depth, depth_conf = self.depth_head(patch_taps, grid=tokens.grid)
-            depth = depth[..., 0]
-        if self.point_head is not None:
-            points, points_conf = self.point_head(patch_taps, grid=tokens.grid)
-        return VGGTOutput(
-            tokens=tokens,
-            pose_enc=pose_enc_list[-1] if pose_enc_list else None,
-            pose_enc_list=pose_enc_list,
-            depth=depth,
-            depth_conf=depth_conf,
-            world_points=points,
-            world_points_conf=points_conf,
-        )
+        return VGGTOutput(tokens=tokens, **self._head_outputs(tokens))
 
 
 # -- presets -------------------------------------------------------------------------------
@@ -177,15 +168,14 @@ def vggt_1b_config() -> VGGTConfig:
 
 def vggt_1b(*, device: torch.device | str | None = None) -> VGGT:
     """The full-size VGGT-1B; under ``device="meta"`` it allocates nothing."""
-    with torch.device(device) if device is not None else nullcontext():
-        return VGGT(vggt_1b_config())
+    return build_model(VGGT, vggt_1b_config(), device=device)
 
 
 def vggt_toy_config(
     *, embed_dim: int = 96, depth: int = 8, num_heads: int = 4, img_size: int = 112
 ) -> VGGTConfig:
     """A toy-world-sized VGGT: same code path as VGGT-1B, four DPT taps, 112² input."""
-    taps = tuple(round(depth * f) - 1 for f in (5 / 24, 12 / 24, 18 / 24, 1.0))
+    taps = scaled_vggt_taps(depth)
     encoder = DinoV2Config(img_size=img_size, embed_dim=embed_dim, depth=2, num_heads=num_heads)
     agg = AggregatorConfig(embed_dim=embed_dim, depth=depth, num_heads=num_heads, image_encoder=encoder)
     dim = agg.token_dim

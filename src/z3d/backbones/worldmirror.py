@@ -15,7 +15,6 @@ dropped explicitly on load (:data:`WORLDMIRROR_DROP_PREFIXES`).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from contextlib import nullcontext
 from dataclasses import dataclass, field, replace
 
 import torch
@@ -23,8 +22,16 @@ import torch.nn.functional as F
 from torch import nn
 
 from z3d.backbones.aggregator import Aggregator, AggregatorConfig, expand_special_tokens
-from z3d.backbones.base import BackboneTokens, CameraPrediction, DepthPrediction, TokenLayout
+from z3d.backbones.base import (
+    BackboneTokens,
+    DepthPrediction,
+    TokenLayout,
+    build_model,
+    check_taps_and_heads,
+    scaled_vggt_taps,
+)
 from z3d.backbones.image_encoder import DinoV2Config
+from z3d.backbones.vggt import VGGTHeads
 from z3d.heads.camera import CameraHead, CameraHeadConfig
 from z3d.heads.dpt import DPTHead, DPTHeadConfig
 from z3d.layers.mlp import Mlp
@@ -306,25 +313,18 @@ class WorldMirrorConfig:
     camera_head: CameraHeadConfig | None = CameraHeadConfig()
 
     def __post_init__(self) -> None:
-        agg, taps, where = self.aggregator, self.out_indices, "WorldMirrorConfig"
-        if agg.aa_block_size != 1:
-            raise ValueError(f"{where}.aggregator.aa_block_size {agg.aa_block_size} must be 1")
-        if not taps or list(taps) != sorted(set(taps)) or taps[0] < 0 or taps[-1] >= agg.depth:
-            raise ValueError(f"{where}.out_indices {taps} must be increasing layers in 0..{agg.depth - 1}")
-        if not 0 <= self.target_tap < len(taps):
-            raise ValueError(f"{where}.target_tap {self.target_tap} is not a position in out_indices")
-        want = (agg.token_dim, agg.image_encoder.patch_size, len(taps))
-        for name in ("depth_head", "point_head", "normal_head"):
-            head = getattr(self, name)
-            got = None if head is None else (head.dim_in, head.patch_size, len(head.out_channels))
-            if got is not None and got != want:
-                raise ValueError(
-                    f"{where}.{name}: (dim_in, patch_size, #out_channels) is {got}, expected {want}"
-                )
-        if self.camera_head is not None and self.camera_head.dim_in != agg.token_dim:
-            raise ValueError(
-                f"{where}.camera_head.dim_in {self.camera_head.dim_in} != token_dim {agg.token_dim}"
-            )
+        check_taps_and_heads(
+            "WorldMirrorConfig",
+            self.aggregator,
+            self.out_indices,
+            self.target_tap,
+            dpt_heads={
+                "depth_head": self.depth_head,
+                "point_head": self.point_head,
+                "normal_head": self.normal_head,
+            },
+            camera_head=self.camera_head,
+        )
 
 
 @dataclass(frozen=True)
@@ -346,7 +346,7 @@ class WorldMirrorOutput:
     normals_conf: torch.Tensor | None
 
 
-class WorldMirror(TokenLayout, nn.Module):
+class WorldMirror(VGGTHeads, TokenLayout, nn.Module):
     """WorldMirror, our implementation; implements :class:`z3d.backbones.base.TokenBackbone`.
 
     Args:
@@ -377,36 +377,17 @@ class WorldMirror(TokenLayout, nn.Module):
         all_idx = list(range(self.config.aggregator.depth))
         wanted = all_idx if return_all_layers else list(self.tap_layers)
         layers = dict(zip(wanted, self.aggregator(images, priors=priors, layers=wanted)))
-        H, W = images.shape[-2:]
-        ps = self.patch_size
         taps = tuple(layers[i] for i in self.tap_layers)
-        return BackboneTokens(
-            taps=taps,
-            tap_layers=self.tap_layers,
-            patch_start_idx=self.patch_start_idx,
-            grid=(H // ps, W // ps),
-            image_size=(H, W),
-            special_tokens=taps[-1][:, :, : self.patch_start_idx],
+        return self._backbone_tokens(
+            images,
+            taps,
+            special_from=taps[-1],
             all_layers=tuple(layers[i] for i in all_idx) if return_all_layers else None,
         )
 
     def decode_depth(self, patch_taps: Sequence[torch.Tensor], *, grid: tuple[int, int]) -> DepthPrediction:
         """Depth and confidence ``[B, S, H, W]`` from patch tokens at every tap (fp32 head)."""
-        if self.depth_head is None:
-            raise ValueError("WorldMirror.decode_depth: this model was built without a depth head")
-        depth, conf = self.depth_head([t.float() for t in patch_taps], grid=grid)
-        return DepthPrediction(depth=depth[..., 0], conf=conf)
-
-    def predict_cameras(self, tokens: BackboneTokens) -> CameraPrediction:
-        """Cameras of every frame from the last tap's camera token."""
-        from z3d.geometry.cameras import to_homogeneous
-        from z3d.geometry.pose_encoding import pose_encoding_to_extri_intri
-
-        if self.camera_head is None:
-            raise ValueError("WorldMirror.predict_cameras: this model was built without a camera head")
-        pose_enc = self.camera_head(tokens.special_tokens[:, :, 0].float())[-1]  # [B, S, 9]
-        cam_from_world, K = pose_encoding_to_extri_intri(pose_enc, tokens.image_size)
-        return CameraPrediction(pose_enc=pose_enc, cam_from_world=to_homogeneous(cam_from_world), K=K)
+        return self._decode_depth_with(self.depth_head, patch_taps, grid=grid, head_name="depth head")
 
     # -- full forward ------------------------------------------------------------------
     def forward(self, images: torch.Tensor, *, priors: WorldMirrorPriors | None = None) -> WorldMirrorOutput:
@@ -414,29 +395,8 @@ class WorldMirror(TokenLayout, nn.Module):
         if images.dim() == 4:
             images = images.unsqueeze(0)
         check_shapes(images=(images, "B S 3 H W"))
-        tokens = self.encode(images, priors=priors)
-        patch_taps = [t.float() for t in tokens.patch_taps()]  # heads run in fp32
-        pose_enc_list = None
-        if self.camera_head is not None:
-            pose_enc_list = tuple(self.camera_head(tokens.special_tokens[:, :, 0].float()))
-
-        def run(head: DPTHead | None) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-            return head(patch_taps, grid=tokens.grid) if head is not None else (None, None)
-
-        depth, depth_conf = run(self.depth_head)
-        points, points_conf = run(self.point_head)
-        normals, normals_conf = run(self.normal_head)
-        return WorldMirrorOutput(
-            tokens=tokens,
-            pose_enc=pose_enc_list[-1] if pose_enc_list else None,
-            pose_enc_list=pose_enc_list,
-            depth=depth[..., 0] if depth is not None else None,
-            depth_conf=depth_conf,
-            world_points=points,
-            world_points_conf=points_conf,
-            normals=normals,
-            normals_conf=normals_conf,
-        )
+        tokens = self.encode(images, priors=priors)  # special tokens from the last tap
+        return WorldMirrorOutput(tokens=tokens, **self._head_outputs(tokens, normals=self.normal_head))
 
 
 # -- presets -------------------------------------------------------------------------------
@@ -447,8 +407,7 @@ def worldmirror_config() -> WorldMirrorConfig:
 
 def worldmirror(*, device: torch.device | str | None = None) -> WorldMirror:
     """The full-size WorldMirror; under ``device="meta"`` it allocates nothing."""
-    with torch.device(device) if device is not None else nullcontext():
-        return WorldMirror(worldmirror_config())
+    return build_model(WorldMirror, worldmirror_config(), device=device)
 
 
 def worldmirror_tiny_config(*, embed_dim: int = 32, depth: int = 4, num_heads: int = 2) -> WorldMirrorConfig:
@@ -456,7 +415,7 @@ def worldmirror_tiny_config(*, embed_dim: int = 32, depth: int = 4, num_heads: i
     encoder = DinoV2Config(img_size=28, embed_dim=embed_dim, depth=1, num_heads=num_heads)
     agg = AggregatorConfig(embed_dim=embed_dim, depth=depth, num_heads=num_heads, image_encoder=encoder)
     dim = agg.token_dim
-    taps = tuple(round(depth * f) - 1 for f in (5 / 24, 12 / 24, 18 / 24, 1.0))
+    taps = scaled_vggt_taps(depth)
     dpt = DPTHeadConfig(dim_in=dim, features=16, out_channels=(8, 16, 32, 32))
     return WorldMirrorConfig(
         aggregator=agg,
