@@ -224,3 +224,29 @@ def test_raises(pipe, image_paths, tmp_path):
         pipe([broken], **good)
     with pytest.raises(ValueError, match=r"targets_image_size\[0\].*aspect"):
         pipe(image_paths, **good, targets_image_size=(56, 56))
+
+
+@pytest.mark.parametrize("conditioning", ["pose12", "rays", "rays_prior"])
+def test_target_intrinsics_reach_the_depth_only_with_ray_conditionings(conditioning: str) -> None:
+    """The paper's pose12 ignores a target's K; rays (and the prior) carry it."""
+    import dataclasses
+
+    gen = torch.Generator().manual_seed(0)
+    torch.manual_seed(0)
+    backbone = VGGT(vggt_toy_config(embed_dim=32, depth=4, num_heads=2, img_size=56))
+    dit = dataclasses.replace(dit_tiny(64, depth=1, num_heads=2), camera_conditioning=conditioning)
+    model = Z3DModel(Z3DConfig(backbone_arch="vggt_toy", dit=dit), backbone)
+    with torch.no_grad():
+        for p in model.denoiser.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=gen))
+    pipe = Z3DPipeline(model, preprocess=PreprocessConfig(target_size=56), mixed_precision="no")
+    images = torch.rand(2, 3, 56, 56, generator=gen)
+    cams = _cameras(3)
+    depths = []
+    for fx in (30.0, 60.0):
+        K = torch.tensor([[[fx, 0.0, 27.5], [0.0, fx, 27.5], [0.0, 0.0, 1.0]]], dtype=torch.float64)
+        pred = pipe(images, targets_cam_from_world=cams[2:], targets_K=K, source_cam_from_world=cams[:2],
+                    num_steps=2, seed=0)  # fmt: skip
+        depths.append(pred.depth)
+    differs = (depths[0] - depths[1]).abs().max() > 1e-6
+    assert bool(differs) == (conditioning != "pose12")

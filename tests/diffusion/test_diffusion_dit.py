@@ -214,3 +214,43 @@ def test_config_roundtrip_and_presets() -> None:
         big = DiT(dataclasses.replace(full, depth=1))
     per_block = sum(p.numel() for p in big.blocks[0].parameters())
     assert per_block == pytest.approx(22 * 2048**2, rel=0.01)  # DECISIONS §9: ≈ 22·D² per block
+
+
+# -- camera conditioning ---------------------------------------------------------------------
+@pytest.mark.parametrize("conditioning", ["rays", "rays_prior"])
+def test_ray_conditionings_read_per_token_geometry(conditioning: str) -> None:
+    cfg = _config(camera_conditioning=conditioning, prior_cells=2)
+    model = _randomize(DiT(cfg)).eval()
+    x_t, t, pose12, sources = _inputs(2, 2, 3, (2, 3))
+    gen = torch.Generator().manual_seed(3)
+    tgt_geo = torch.randn(2, 3, 6, cfg.target_geometry_dim, generator=gen)
+    src_geo = torch.randn(2, 2, 6, cfg.source_geometry_dim, generator=gen)
+    kwargs = dict(grid=(2, 3), sources=sources, target_geometry=tgt_geo, source_geometry=src_geo)
+    with torch.no_grad():
+        out = model(x_t, t, pose12, **kwargs)
+        # One target token's geometry changes that token (and, through attention, others).
+        moved = tgt_geo.clone()
+        moved[0, 1, 4] += 1.0
+        changed = model(x_t, t, pose12, **{**kwargs, "target_geometry": moved})
+        assert (changed - out)[0, 1, 4].abs().max() > 1e-3
+        assert torch.equal(changed[1], out[1])  # other samples untouched
+        # Source geometry enters the context; the sampling cache carries it.
+        src_moved = src_geo + 0.5
+        assert (model(x_t, t, pose12, **{**kwargs, "source_geometry": src_moved}) - out).abs().max() > 1e-3
+        cache = model.precompute_context(sources, source_grid=(2, 3), source_geometry=src_geo)
+        cached = model(x_t, t, pose12, grid=(2, 3), context=cache, target_geometry=tgt_geo)
+        assert torch.allclose(cached, out, atol=1e-5)
+    with pytest.raises(ValueError, match="target_geometry: required"):
+        model(x_t, t, pose12, grid=(2, 3), sources=sources, source_geometry=src_geo)
+    with pytest.raises(ValueError, match="source_geometry: required"):
+        model(x_t, t, pose12, grid=(2, 3), sources=sources, target_geometry=tgt_geo)
+
+
+def test_camera_conditioning_dims_and_paper_default() -> None:
+    assert _config().camera_conditioning == "pose12"
+    assert (_config().target_geometry_dim, _config().source_geometry_dim) == (0, 0)
+    assert not hasattr(DiT(_config()), "target_geometry_embed")  # the paper's model is unchanged
+    assert _config(camera_conditioning="rays").target_geometry_dim == 6
+    assert _config(camera_conditioning="rays_prior", prior_cells=7).target_geometry_dim == 6 + 2 * 49
+    with pytest.raises(ValueError, match="camera_conditioning"):
+        _config(camera_conditioning="plucker")
