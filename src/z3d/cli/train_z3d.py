@@ -203,6 +203,9 @@ def features_command(
     device: str | None = typer.Option(None, "--device", help="torch device (default: cuda if present)"),
     bf16: bool = typer.Option(False, "--bf16", help="run the backbone under bf16 autocast"),
     seed: int = typer.Option(0, "--seed", help="seed of the per-item generators"),
+    length: int | None = typer.Option(
+        None, "--length", min=1, help="cache this many samples, each a random mined sequence (default: all)"
+    ),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace a cache of a different plan"),
 ) -> None:
     """Encode a scene set with the frozen backbone once: source taps + target tokens per sample."""
@@ -220,7 +223,7 @@ def features_command(
         arch, backbone_config = read_backbone_config(backbone)
         dataset = SceneDataset(
             data, split, num_sources=num_sources, num_targets=num_targets, sequence_key=sequence_key,
-            resolution=_parse_resolution(resolution), seed=seed, load_ldi=False,
+            resolution=_parse_resolution(resolution), seed=seed, load_ldi=False, length=length,
         )  # fmt: skip
     except (ValueError, FileNotFoundError) as err:
         raise typer.BadParameter(str(err)) from None
