@@ -155,3 +155,21 @@ def test_ema_tracks_and_restores():
     other = EMA(model, decay=0.9)
     other.load_state_dict(state)
     assert other.decay == 0.5 and other.num_updates == 1
+
+
+def test_ema_warmup_forgets_the_initial_weights():
+    """With warm-up the decay of update n is min(decay, (1+n)/(10+n)); without it a short run keeps its init."""
+    from z3d.train.ema import EMA
+
+    model = torch.nn.Linear(1, 1, bias=False)
+    with torch.no_grad():
+        model.weight.fill_(0.0)
+    plain, warm = EMA(model, decay=0.998), EMA(model, decay=0.998, warmup=True)
+    with torch.no_grad():
+        model.weight.fill_(1.0)  # the optimiser moved the weights once and for all
+    for _ in range(400):
+        plain.update(model)
+        warm.update(model)
+    assert warm.current_decay() == pytest.approx(401 / 410)
+    assert float(plain.shadow["weight"]) == pytest.approx(1 - 0.998**400, rel=1e-4)  # ≈ 0.55: half the init
+    assert float(warm.shadow["weight"]) > 0.999

@@ -37,6 +37,7 @@ class TrainConfig:
     grad_accum: int = 1
     optim: OptimConfig = field(default_factory=OptimConfig)
     ema_decay: float = 0.9995
+    ema_warmup: bool = True
     mixed_precision: Literal["auto", "no", "bf16"] = "auto"
     log_every: int = 10
     val_every: int = 200
@@ -170,7 +171,7 @@ def _prepare(task: TrainTask, config: TrainConfig, acc):
     model = task.build_model()
     optimizer, scheduler = build_optimizer(model, config.optim, total_steps=config.steps)
     model, optimizer = acc.prepare(model, optimizer)
-    ema = EMA(acc.unwrap_model(model), decay=config.ema_decay)
+    ema = EMA(acc.unwrap_model(model), decay=config.ema_decay, warmup=config.ema_warmup)
     acc.register_for_checkpointing(scheduler, ema)
     return model, optimizer, scheduler, ema
 
@@ -304,18 +305,28 @@ def checkpoint_dir(out_dir: str | Path, step: int | None = None) -> Path:
 
 
 def export_checkpoint(
-    task: TrainTask, config: TrainConfig, checkpoint: str | Path, directory: str | Path
+    task: TrainTask,
+    config: TrainConfig,
+    checkpoint: str | Path,
+    directory: str | Path,
+    *,
+    weights: Literal["ema", "raw"] = "ema",
 ) -> Path:
-    """Export the EMA weights a checkpoint holds, as the loop exports its final ones.
+    """Export the EMA (or the raw, optimised) weights a checkpoint holds.
 
     The checkpoint is restored through the same accelerate state as ``--resume`` (model,
-    optimiser, schedule, EMA), so the export equals what the run would have written had it
-    ended at that step, before any later update. Runs on the CPU.
+    optimiser, schedule, EMA), so the EMA export equals what the run would have written had
+    it ended at that step, before any later update. Runs on the CPU.
     """
+    if weights not in ("ema", "raw"):
+        raise ValueError(f"weights: expected 'ema' or 'raw', got {weights!r}")
     acc = build_accelerator(config, cpu=True)
     model, _, _, ema = _prepare(task, config, acc)
     acc.load_state(str(checkpoint))
-    _export_ema(task, acc, model, ema, Path(directory))
+    if weights == "ema":
+        _export_ema(task, acc, model, ema, Path(directory))
+    else:
+        task.export(copy.deepcopy(acc.unwrap_model(model)).float().eval(), Path(directory))
     return Path(directory)
 
 
