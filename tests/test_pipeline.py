@@ -15,6 +15,13 @@ from z3d.model import Z3DConfig, Z3DModel
 from z3d.pipeline import PreprocessConfig, Z3DPipeline, preprocess_intrinsics, preprocessed_size
 
 
+class _RandomFovPipeline(Z3DPipeline):
+    """A random backbone's field-of-view estimate is noise: these tests skip the FoV check."""
+
+    def __call__(self, *args, **kwargs):
+        return super().__call__(*args, **{"fov_tolerance": None, **kwargs})
+
+
 def tiny_pipeline(seed: int = 0) -> Z3DPipeline:
     """A random tiny Z3D whose denoiser is perturbed off its zero init (so poses matter)."""
     gen = torch.Generator().manual_seed(seed)
@@ -24,7 +31,7 @@ def tiny_pipeline(seed: int = 0) -> Z3DPipeline:
     with torch.no_grad():
         for p in model.denoiser.parameters():
             p.add_(0.05 * torch.randn(p.shape, generator=gen))
-    return Z3DPipeline(model, preprocess=PreprocessConfig(target_size=56), mixed_precision="no")
+    return _RandomFovPipeline(model, preprocess=PreprocessConfig(target_size=56), mixed_precision="no")
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -112,7 +119,7 @@ def test_config_roundtrip(pipe, image_paths, tmp_path):
         "model.safetensors",
     ]
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary leftovers
-    loaded = Z3DPipeline.from_pretrained(tmp_path / "pipe", mixed_precision="no")
+    loaded = type(pipe).from_pretrained(tmp_path / "pipe", mixed_precision="no")
     assert loaded.model.config == pipe.model.config and loaded.preprocess == pipe.preprocess
     kw = dict(targets_cam_from_world=_cameras(2), targets_K=_K(2), num_steps=2, num_samples=2)
     torch.testing.assert_close(loaded(image_paths, **kw).depth, pipe(image_paths, **kw).depth, rtol=0, atol=0)

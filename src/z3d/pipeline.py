@@ -23,7 +23,7 @@ preprocessing, free metadata) + ``model.safetensors`` (denoiser + token standard
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,6 +53,12 @@ Precision = Literal["auto", "no", "bf16"]
 BACKBONE_DIR = "backbone"
 FORMAT = "z3d-pipeline"
 FORMAT_VERSION = 1
+# Targets are denoised in consecutive chunks of the trained group size (the stage-2 data's
+# num_targets; this when the metadata does not say): a target's depth depends only on its chunk.
+DEFAULT_TARGET_GROUP = 4
+MAX_RELATIVE_TRANSLATION = 100.0  # target translations, in units of source 0's median depth
+FOV_TOLERANCE = 0.05  # relative field-of-view difference a pose12 model tolerates (it ignores K)
+ProgressFn = Callable[[int, int], None]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -311,6 +317,13 @@ class Z3DPipeline:
     def device(self) -> torch.device:
         return self.model.standardizer.mean.device
 
+    @property
+    def target_group_size(self) -> int:
+        """Targets denoised jointly: the trained ``num_targets`` (metadata), else ``DEFAULT_TARGET_GROUP``."""
+        data = ((self.metadata.get("training") or {}).get("config") or {}).get("data") or {}
+        value = data.get("num_targets") if isinstance(data, dict) else None
+        return value if isinstance(value, int) and not isinstance(value, bool) and value >= 1 else DEFAULT_TARGET_GROUP
+
     # -- persistence ---------------------------------------------------------------------------
     @classmethod
     def from_pretrained(
@@ -469,8 +482,17 @@ class Z3DPipeline:
         num_steps: int = 50,
         num_samples: int = 1,
         seed: int = 0,
+        target_names: Sequence[str] | None = None,
+        progress: ProgressFn | None = None,
+        fov_tolerance: float | None = FOV_TOLERANCE,
     ) -> Z3DPrediction:
         """Synthesise depth at every target camera.
+
+        Targets are denoised in consecutive chunks of :attr:`target_group_size` (input
+        order), each chunk in one joint pass: a target's depth depends only on the poses of
+        its chunk, and the noise of target ``i`` only on ``(seed, i)``. Translations beyond
+        ``MAX_RELATIVE_TRANSLATION`` source-0 median depths, a target field of view a
+        ``pose12`` model cannot honour, and non-finite outputs are errors naming the target.
 
         Args:
             images: source images (paths or PIL; source 0 first), all of one size; or a
@@ -487,6 +509,11 @@ class Z3DPipeline:
             num_steps: Euler steps.
             num_samples: independent samples; > 1 also gives the per-pixel std.
             seed: the noise seed (samples are reproducible per seed and device).
+            target_names: names used in error messages (default ``targets_cam_from_world[i]``).
+            progress: called with ``(targets done, targets)`` after each chunk.
+            fov_tolerance: largest relative difference between a target's field of view and
+                the sources' (the 3DFM's estimate) when the model's camera conditioning is
+                ``pose12`` (it ignores target intrinsics); None skips the check.
 
         Returns:
             A :class:`Z3DPrediction`.
@@ -508,9 +535,13 @@ class Z3DPipeline:
         K_out = self._target_intrinsics(
             tgt_K, sizes, out_size, is_tensor_input=isinstance(images, torch.Tensor)
         )  # [S_tgt, 3, 3]
+        names = [f"targets_cam_from_world[{i}]" for i in range(tgt_pose.shape[0])]
+        if target_names is not None:
+            names = [f"{label} ({name!r})" for label, name in zip(names, target_names)]
         return self._run(
             src_images, tgt_pose, K_out, src_pose, src_depth, metric_scale,
-            num_steps=num_steps, num_samples=num_samples, seed=seed,
+            num_steps=num_steps, num_samples=num_samples, seed=seed, names=names, progress=progress,
+            fov_tolerance=fov_tolerance,
         )  # fmt: skip
 
     def _run(
@@ -525,6 +556,9 @@ class Z3DPipeline:
         num_steps: int,
         num_samples: int,
         seed: int,
+        names: list[str],
+        progress: ProgressFn | None = None,
+        fov_tolerance: float | None = FOV_TOLERANCE,
     ) -> Z3DPrediction:
         from z3d.diffusion.sampling import sample_tokens
 
@@ -547,34 +581,54 @@ class Z3DPipeline:
         )
         src0 = src_pose[0] if src_pose is not None else torch.eye(4, dtype=torch.float64)
         pose_scale = torch.tensor([scale * median_3dfm], dtype=torch.float64)  # source 0's median depth
-        pose12 = relative_pose12(src0[None], tgt_pose[None], pose_scale).to(device)  # [1, S_tgt, 12]
-        S_tgt, P, C = tgt_pose.shape[0], grid[0] * grid[1], model.config.dit.in_dim
-        # Noise is drawn on the CPU so that a seed gives the same samples on every device.
-        gen = torch.Generator().manual_seed(seed)
-        noise = torch.randn(num_samples, S_tgt, P, C, generator=gen).to(device)
-        reps = [t.expand(num_samples, *t.shape[1:]) for t in taps]  # L x [N, S_src, P, C]
-        with self._autocast():
-            x0 = sample_tokens(
-                model.denoiser,
-                sources=reps,
-                pose12=pose12.expand(num_samples, -1, -1),
-                grid=grid,
-                config=model.config.flow,
-                noise=noise,
-                num_steps=num_steps,
-            )
-        target_tokens = model.standardizer.denormalize(x0.float())  # [N, S_tgt, P, C]
-        decoded = model.decode(target_tokens, grid=grid, sources=reps)
-        samples = decoded.depth.float().cpu() * scale  # [N, S_tgt, H, W]
+        pose12 = relative_pose12(src0[None], tgt_pose[None], pose_scale)[0]  # [S_tgt, 12]
+        _check_translations(pose12, names)
         src_K = cams.K[0].float().cpu().clone()
         src_K[:, :2, 2] -= 0.5  # VGGT's principal point (W/2, H/2) -> integer pixel centres
+        pose12_only = getattr(model.config.dit, "camera_conditioning", "pose12") == "pose12"
+        if pose12_only and fov_tolerance is not None:
+            size = (int(src_images.shape[-2]), int(src_images.shape[-1]))
+            _check_field_of_view(K_out, src_K, size, names, tolerance=fov_tolerance)
+        # Noise is drawn on the CPU so that a seed gives the same samples on every device; one
+        # stream in target-major order [S_tgt, N, P, C], so target i's noise depends on (seed, i).
+        S_tgt, P, C = tgt_pose.shape[0], grid[0] * grid[1], model.config.dit.in_dim
+        gen = torch.Generator().manual_seed(seed)
+        reps = [t.expand(num_samples, *t.shape[1:]) for t in taps]  # L x [N, S_src, P, C]
+        group, depth_chunks, conf_chunks = self.target_group_size, [], []
+        for start in range(0, S_tgt, group):
+            stop = min(start + group, S_tgt)
+            noise = torch.randn(stop - start, num_samples, P, C, generator=gen).transpose(0, 1)  # [N, s, P, C]
+            with self._autocast():
+                x0 = sample_tokens(
+                    model.denoiser,
+                    sources=reps,
+                    pose12=pose12[start:stop].to(device)[None].expand(num_samples, -1, -1),
+                    grid=grid,
+                    config=model.config.flow,
+                    noise=noise.contiguous().to(device),
+                    num_steps=num_steps,
+                )
+            target_tokens = model.standardizer.denormalize(x0.float())  # [N, s, P, C]
+            decoded = model.decode(target_tokens, grid=grid, sources=reps)
+            depth_chunks.append(decoded.depth.float().cpu() * scale)  # [N, s, H, W]
+            conf_chunks.append(decoded.conf.float().cpu())
+            for offset in range(stop - start):
+                if not bool(torch.isfinite(depth_chunks[-1][:, offset]).all()):
+                    raise ValueError(
+                        f"{names[start + offset]}: the model produced non-finite depth for this target "
+                        "(check its pose and intrinsics)"
+                    )
+            if progress is not None:
+                progress(stop, S_tgt)
+        samples = torch.cat(depth_chunks, dim=1)  # [N, S_tgt, H, W]
+        conf = torch.cat(conf_chunks, dim=1)  # [N, S_tgt, H, W]
         src_cams = cams.cam_from_world[0].float().cpu().clone()
         src_cams[:, :3, 3] *= scale
         return Z3DPrediction(
             depth=samples.mean(dim=0),
             depth_std=samples.std(dim=0, correction=0) if num_samples > 1 else None,
             depth_samples=samples,
-            depth_conf=decoded.conf.float().cpu().mean(dim=0),
+            depth_conf=conf.mean(dim=0),
             targets_K=K_out.float(),
             targets_cam_from_world=tgt_pose.float(),
             source_depth=src_pred.depth[0].float().cpu() * scale,
@@ -585,6 +639,56 @@ class Z3DPipeline:
             scale_source=scale_source,
             image_size=(int(samples.shape[-2]), int(samples.shape[-1])),
         )
+
+
+def _check_translations(pose12: torch.Tensor, names: list[str]) -> None:
+    """Refuse a target whose distance to source 0 is far beyond the scene's scale.
+
+    Shapes:
+        pose12 [S_tgt, 12] (translations already divided by source 0's median depth).
+    """
+    distance = pose12.double().reshape(-1, 3, 4)[:, :, 3].norm(dim=-1)  # [S_tgt]
+    for idx, value in enumerate(distance.tolist()):
+        if not value <= MAX_RELATIVE_TRANSLATION:  # also catches NaN / inf
+            raise ValueError(
+                f"{names[idx]}: translation is {value:.3g} times source 0's median depth from source 0 "
+                f"(limit {MAX_RELATIVE_TRANSLATION:g}); check the pose's units and the scale"
+            )
+
+
+def _field_of_view(K: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Horizontal and vertical field of view in radians ``[..., 2]`` of ``K`` on an ``(H, W)`` grid."""
+    H, W = size
+    fx, fy = K[..., 0, 0].double(), K[..., 1, 1].double()
+    return torch.stack([2 * torch.atan(W / (2 * fx)), 2 * torch.atan(H / (2 * fy))], dim=-1)
+
+
+def _check_field_of_view(
+    targets_K: torch.Tensor,
+    source_K: torch.Tensor,
+    size: tuple[int, int],
+    names: list[str],
+    *,
+    tolerance: float = FOV_TOLERANCE,
+) -> None:
+    """A ``pose12`` model ignores target intrinsics: refuse a target FoV it would not honour.
+
+    Shapes:
+        targets_K [S_tgt, 3, 3], source_K [S_src, 3, 3] (both on the output grid ``size``).
+    """
+    import math
+
+    reference = _field_of_view(source_K, size).mean(dim=0)  # [2]
+    for idx, fov in enumerate(_field_of_view(targets_K, size)):
+        rel = ((fov - reference).abs() / reference).max()
+        if not float(rel) <= tolerance:
+            got, want = (math.degrees(v) for v in (float(fov[0]), float(reference[0])))
+            raise ValueError(
+                f"{names[idx].replace('cam_from_world', 'K')}: field of view {got:.1f} deg differs from the sources' "
+                f"{want:.1f} deg (the 3DFM's estimate) by more than {tolerance:.0%}; this model's "
+                "camera conditioning (pose12) ignores target intrinsics, so it would predict depth for the "
+                "sources' field of view"
+            )
 
 
 def _as_tensor(x: Any, field: str) -> torch.Tensor:

@@ -75,6 +75,7 @@ def _args(setup, out: Path, *, targets: Path | None = None, images=None) -> list
     return [
         "predict", "--images", *map(str, images), "--targets", str(targets or setup["targets"]),
         "--checkpoint", str(setup["ckpt"]), "--out", str(out), "--steps", "2", "--precision", "no",
+        "--fov-tolerance", "inf",  # a random backbone's field-of-view estimate is noise
     ]  # fmt: skip
 
 

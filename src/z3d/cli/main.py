@@ -25,6 +25,7 @@ from z3d.cli import (
     train_z3d,
     world,
 )
+from z3d.cli.errors import wrap_commands
 
 app = typer.Typer(
     name="z3d",
@@ -32,6 +33,19 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
 )
+
+
+
+@app.callback()
+def _root(
+    ctx: typer.Context,
+    debug: bool = typer.Option(
+        False, "--debug", help="show the full traceback of an error (also: Z3D_DEBUG=1)"
+    ),
+) -> None:
+    """Zero-Shot Novel Depth Synthesis: depth at cameras nobody photographed."""
+    ctx.meta["z3d.debug"] = debug
+
 
 app.command("bundle")(bundle.bundle)
 app.command("demo")(demo.demo)
@@ -52,6 +66,7 @@ app.add_typer(data.app, name="data")
 app.add_typer(evaluate.app, name="eval")
 app.add_typer(probe.app, name="probe")
 app.add_typer(analyze.app, name="analyze")
+wrap_commands(app)  # every command: a bad input is one line naming the file and field, exit 2
 
 
 if __name__ == "__main__":

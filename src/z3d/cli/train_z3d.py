@@ -20,12 +20,14 @@ from __future__ import annotations
 import copy
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import typer
 
-from z3d.train.z3d_task import Z3D_PRESETS, Z3DTrainConfig
 from z3d.utils.io import read_json_object
+
+if TYPE_CHECKING:  # torch comes with the task module: imported inside the commands (fast --help)
+    from z3d.train.z3d_task import Z3DTrainConfig
 
 
 # -- configuration ----------------------------------------------------------------------------
@@ -57,6 +59,8 @@ def _merge(base: dict[str, Any], update: dict[str, Any], where: str) -> dict[str
 
 def preset_config(name: str, *, stage: int = 1, backbone_dir: Path | None = None) -> Z3DTrainConfig:
     """A preset, its DiT sized to the backbone in ``backbone_dir`` when given."""
+    from z3d.train.z3d_task import Z3D_PRESETS
+
     if name not in Z3D_PRESETS:
         raise ValueError(f"--config: unknown preset {name!r}; known: {sorted(Z3D_PRESETS)} (or a JSON file)")
     if stage not in Z3D_PRESETS[name]:
@@ -72,6 +76,7 @@ def load_train_config(
     spec: str, *, stage: int | None = None, backbone_dir: Path | None = None
 ) -> Z3DTrainConfig:
     """Resolve ``--config`` (preset name or JSON file) into a config (see the module docstring)."""
+    from z3d.train.z3d_task import Z3D_PRESETS, Z3DTrainConfig
     from z3d.utils.config import config_from_dict, config_to_dict
 
     path = Path(spec)
@@ -98,6 +103,7 @@ def load_train_config(
 def apply_overrides(config: Z3DTrainConfig, overrides: list[str]) -> Z3DTrainConfig:
     """Apply ``key.sub=value`` overrides to the config's fields; unknown keys are errors."""
     from z3d.cli.train import apply_overrides as apply_to_tree
+    from z3d.train.z3d_task import Z3DTrainConfig
     from z3d.utils.config import config_from_dict, config_to_dict
 
     return config_from_dict(Z3DTrainConfig, apply_to_tree(config_to_dict(config), overrides), where="--set")

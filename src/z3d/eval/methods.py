@@ -140,6 +140,8 @@ class Z3DMethod:
             num_steps=self.num_steps,
             num_samples=self.num_samples,
             seed=seed,
+            # Scoring measures the model on the dataset's own cameras; it never refuses a sample.
+            fov_tolerance=None,
         )
         samples = pred.depth_samples if self.num_samples > 1 else None
         return MethodOutput(depth=pred.depth, samples=samples)
