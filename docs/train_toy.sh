@@ -6,8 +6,9 @@
 #
 # STEP: features_1to1 z3d_s1 z3d_s2 dd_s1 dd_s2 lvsm (default: all, in that order); features_2to4
 # caches the 2->4 samples too, for longer stage-2 runs (--features, as in z3d_s1).
-# Re-runnable: a finished run (OUT/model/config.json) is skipped, a begun one resumes from its last
-# checkpoint, a finished feature cache is kept. Each step's wall time goes to $R/train_toy.log.
+# Re-runnable: a finished run (OUT/model/config.json) is skipped, a begun one (a non-empty OUT)
+# resumes from its last checkpoint (from step 0 when it has none: `z3d train` refuses a non-empty
+# OUT without --resume), a finished feature cache is kept. Each step's wall time goes to $R/train_toy.log.
 set -euo pipefail
 
 BB=${BB:-/work/data/checkpoints/backbone_toy}
@@ -32,7 +33,7 @@ train() { # OUT CMD...: skip a finished run, resume a begun one
   shift
   if [[ -f $out/model/config.json ]]; then
     echo "skip $out (finished)"
-  elif compgen -G "$out/checkpoints/step_*" >/dev/null; then
+  elif [[ -d $out && -n $(ls -A "$out") ]]; then
     timed "$(basename "$out")" "$@" --resume
   else
     timed "$(basename "$out")" "$@"

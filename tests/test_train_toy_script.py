@@ -57,6 +57,16 @@ def test_fresh_begun_and_finished_runs(env: dict[str, str]) -> None:
     assert "skip" in result.stdout and "dd_s1" in result.stdout
 
 
+def test_begun_run_without_checkpoint_resumes(env: dict[str, str]) -> None:
+    """A run that stopped before its first checkpoint leaves a non-empty OUT: resumed, not refused."""
+    run = Path(env["R"]) / "z3d_s1"
+    run.mkdir(parents=True)
+    (run / "run_config.json").write_text("{}")
+    result, calls = _run(env, "z3d_s1")
+    assert result.returncode == 0, result.stderr
+    assert len(calls) == 1 and calls[0].endswith("--resume")
+
+
 def test_finished_feature_cache_is_kept(env: dict[str, str]) -> None:
     cache = Path(env["C"]) / "toy_1to1_train"
     cache.mkdir(parents=True)

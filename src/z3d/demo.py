@@ -36,6 +36,7 @@ class DemoConfig:
         num_steps: Euler steps of Z3D and DD.
         num_samples: Z3D samples per target (their spread is the uncertainty map).
         seed: noise seed.
+        overwrite: start over in an ``out`` that holds another demo run (else a rerun resumes).
     """
 
     bundle: str = "toy"
@@ -46,6 +47,7 @@ class DemoConfig:
     num_steps: int = 50
     num_samples: int = 4
     seed: int = 0
+    overwrite: bool = False
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -94,7 +96,8 @@ def run_demo(
         config: what to run.
         progress: called with ``(protocol, done, total)`` after each sample.
     """
-    from z3d.eval.loading import build_methods, method_sources
+    from z3d.eval.loading import build_methods, checkpoint_identity, method_sources
+    from z3d.eval.methods import METHOD_NAMES
     from z3d.eval.runner import evaluate
     from z3d.eval.tables import summarize
     from z3d.zoo import resolve_bundle
@@ -116,8 +119,14 @@ def run_demo(
             save_predictions=config.max_scenes_records, seed=config.seed,
         )  # fmt: skip
         run_dir = out / protocol
+        identity = {
+            "checkpoint": checkpoint_identity(sources, METHOD_NAMES),
+            "num_steps": config.num_steps,
+            "samples": {"Z3D": config.num_samples, "others": 1},
+        }
         rows = evaluate(
             methods, scenes, run_dir, config=eval_config, backbone=backbone,
+            identity=identity, overwrite=config.overwrite,
             progress=None if progress is None else (lambda d, t, p=protocol: progress(p, d, t)),
         )  # fmt: skip
         tables[protocol] = summarize(rows, run_dir, title=f"demo scenes, {protocol}")

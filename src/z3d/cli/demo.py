@@ -8,7 +8,7 @@ import typer
 
 
 def demo(
-    out: Path = typer.Option(Path("z3d_demo"), "--out", help="output directory (a rerun resumes)"),
+    out: Path = typer.Option(Path("z3d_demo"), "--out", help="output directory (a rerun of the same run resumes)"),
     bundle: str = typer.Option("toy", "--bundle", help="model bundle directory or shipped name"),
     scenes: Path | None = typer.Option(
         None, "--scenes", help="mined dataset root (default: the bundled scenes)"
@@ -20,6 +20,10 @@ def demo(
     samples: int = typer.Option(4, "--samples", min=1, help="Z3D samples per target (uncertainty map)"),
     protocols: str = typer.Option("1to1,2to4", "--protocols", help="comma list of 1to1, 2to4"),
     threads: int | None = typer.Option(None, "--threads", min=1, help="torch CPU threads"),
+    seed: int = typer.Option(0, "--seed", help="noise seed"),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="start over in an --out that holds another demo run"
+    ),
 ) -> None:
     """Run Z3D, DD, LVSM+3DFM, reprojection and the 3DFM oracle on held-out rooms; print the table."""
     import time
@@ -37,6 +41,7 @@ def demo(
     config = DemoConfig(
         bundle=bundle, scenes=None if scenes is None else str(scenes), protocols=names,
         max_per_scene=max_per_scene, num_steps=num_steps, num_samples=samples,
+        seed=seed, overwrite=overwrite,
     )  # fmt: skip
     console = Console()
     start = time.perf_counter()

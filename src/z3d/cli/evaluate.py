@@ -78,6 +78,9 @@ def run(
     ),
     units: str = typer.Option("m", "--units", help="m | mm: the dataset's units (spann3r's ICP threshold)"),
     threads: int | None = typer.Option(None, "--threads", min=1, help="torch CPU threads"),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="start over in an --out that holds another run (else a rerun resumes it)"
+    ),
 ) -> None:
     """Run the evaluation when no subcommand is given."""
     if ctx.invoked_subcommand is not None:
@@ -91,7 +94,7 @@ def run(
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn, TimeRemainingColumn
 
-    from z3d.eval.loading import build_methods, method_sources
+    from z3d.eval.loading import build_methods, checkpoint_identity, method_sources
     from z3d.eval.metrics.pointcloud import PointCloudConfig, spann3r_config
     from z3d.eval.runner import DEFAULT_QUERY_POINTS, EvalConfig, evaluate
     from z3d.eval.tables import format_markdown, summarize
@@ -109,6 +112,11 @@ def run(
         )  # fmt: skip
         sources = method_sources(checkpoint, protocol=protocol, dd=dd, lvsm=lvsm)
         names = _available_methods(sources, methods)
+        identity = {
+            "checkpoint": checkpoint_identity(sources, names),
+            "num_steps": num_steps,
+            "samples": samples,
+        }
         built, backbone = build_methods(sources, names=names, num_steps=num_steps, num_samples=samples)
     except (ValueError, FileNotFoundError, KeyError) as err:
         raise typer.BadParameter(str(err)) from None
@@ -119,7 +127,7 @@ def run(
         task = bar.add_task(f"eval {split} {protocol}", total=None)
         try:
             rows = evaluate(
-                built, data, out, config=config, backbone=backbone,
+                built, data, out, config=config, backbone=backbone, identity=identity, overwrite=overwrite,
                 progress=lambda done, total: bar.update(task, completed=done, total=total),
             )  # fmt: skip
         except (ValueError, FileNotFoundError) as err:

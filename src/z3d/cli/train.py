@@ -92,13 +92,21 @@ def _check_resume(out: Path, tree: dict[str, Any], *, resume: bool) -> None:
 
 
 def run_task(
-    task: Any, train_cfg: Any, tree: dict[str, Any], *, out: Path, resume: bool, threads: int | None
+    task: Any,
+    train_cfg: Any,
+    tree: dict[str, Any],
+    *,
+    out: Path,
+    resume: bool,
+    threads: int | None,
+    overwrite: bool = False,
 ):
     """Set up the runtime, save the resolved config and run the loop; returns its result."""
-    from z3d.train.loop import train
+    from z3d.train.loop import claim_run_dir, train
     from z3d.utils.io import write_json_atomic
     from z3d.utils.runtime import RuntimeConfig, setup_runtime
 
+    claim_run_dir(out, resume=resume, overwrite=overwrite)
     _check_resume(out, tree, resume=resume)
     setup_runtime(RuntimeConfig(seed=train_cfg.seed, num_threads=threads))
     out.mkdir(parents=True, exist_ok=True)
@@ -122,6 +130,7 @@ def backbone(
     overrides: list[str] = typer.Option(
         [], "--set", help="override a field: train.X=V or task.X=V (dotted; repeatable)"
     ),
+    overwrite: bool = typer.Option(False, "--overwrite", help="start over in a non-empty --out"),
 ) -> None:
     """Train a VGGT backbone the way VGGT is trained; exports the EMA weights to OUT/model."""
     from z3d.train.backbone_task import BACKBONE_PRESETS, BackboneTask
@@ -135,7 +144,9 @@ def backbone(
         train_cfg, task_cfg, tree = resolve_run_config(
             BACKBONE_PRESETS[preset](), options=options, overrides=overrides
         )
-        result = run_task(BackboneTask(task_cfg), train_cfg, tree, out=out, resume=resume, threads=threads)
+        result = run_task(
+            BackboneTask(task_cfg), train_cfg, tree, out=out, resume=resume, threads=threads, overwrite=overwrite
+        )
     except (ValueError, FileNotFoundError) as err:
         typer.echo(f"z3d train backbone: {err}", err=True)
         raise typer.Exit(2) from None
@@ -148,14 +159,16 @@ def backbone_export(
     run: Path = typer.Option(..., "--run", help="a `z3d train backbone` run directory"),
     out: Path = typer.Option(..., "--out", help="model directory to write (config.json + model.safetensors)"),
     step: int | None = typer.Option(None, "--step", min=1, help="checkpoint step (default: the latest)"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace a non-empty --out"),
 ) -> None:
     """Export the EMA weights of a backbone run's checkpoint, as the run would at that step."""
     from z3d.train.backbone_task import BackboneTask, BackboneTaskConfig
     from z3d.train.loop import TrainConfig, checkpoint_dir, export_checkpoint
     from z3d.utils.config import config_from_dict
-    from z3d.utils.io import read_json_object
+    from z3d.utils.io import check_output_dir, read_json_object
 
     try:
+        check_output_dir(out, overwrite=overwrite)
         tree = read_json_object(run / RUN_CONFIG_NAME)
         if not {"train", "task"} <= set(tree):
             raise ValueError(

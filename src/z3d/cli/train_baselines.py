@@ -32,6 +32,7 @@ _DATA = typer.Option(..., "--data", help="dataset root holding <split>/<scene>/"
 _OUT = typer.Option(..., "--out", help="run directory: checkpoints, logs, history, model/")
 _STEPS = typer.Option(None, "--steps", min=1, help="optimiser steps (default: the preset's)")
 _RESUME = typer.Option(False, "--resume", help="continue from the latest checkpoint in --out")
+_OVERWRITE = typer.Option(False, "--overwrite", help="start over in a non-empty --out (its run's files removed)")
 _OVERRIDES = typer.Option(None, "--set", help=_SET_HELP)
 _CPU = typer.Option(False, "--cpu", help="train on the CPU even when a GPU is present")
 _THREADS = typer.Option(None, "--threads", min=1, help="torch CPU threads (1 on a busy machine)")
@@ -74,11 +75,12 @@ def build_run_config(
     return apply_overrides(config, list(overrides or []))
 
 
-def prepare_run(config: Any, *, out: Path, resume: bool) -> bool:
-    """Check (on ``--resume``) and write ``OUT/run_config.json``; returns whether a checkpoint exists."""
-    from z3d.train.loop import list_checkpoints
+def prepare_run(config: Any, *, out: Path, resume: bool, overwrite: bool = False) -> bool:
+    """Claim ``out``, check (on ``--resume``) and write ``OUT/run_config.json``; whether a checkpoint exists."""
+    from z3d.train.loop import claim_run_dir, list_checkpoints
     from z3d.utils.config import load_config, save_config
 
+    claim_run_dir(out, resume=resume, overwrite=overwrite)
     config_path = out / RUN_CONFIG_NAME
     has_checkpoint = resume and bool(list_checkpoints(out))
     if resume and config_path.is_file() and load_config(type(config), config_path) != config:
@@ -115,6 +117,7 @@ def dd_command(
     ),
     steps: int | None = _STEPS,
     resume: bool = _RESUME,
+    overwrite: bool = _OVERWRITE,
     overrides: list[str] | None = _OVERRIDES,
     cpu: bool = _CPU,
     threads: int | None = _THREADS,
@@ -132,7 +135,7 @@ def dd_command(
             return _print(config)
         if not config.backbone:
             raise ValueError("--backbone: the Depth Diffusion baseline needs the 3DFM's directory")
-        has_checkpoint = prepare_run(config, out=out, resume=resume)
+        has_checkpoint = prepare_run(config, out=out, resume=resume, overwrite=overwrite)
         task = DDTask(config, calibrate=not has_checkpoint, device="cpu" if cpu else None)
     except (ValueError, FileNotFoundError) as err:
         raise typer.BadParameter(str(err)) from None
@@ -148,6 +151,7 @@ def lvsm_command(
     init: Path | None = typer.Option(None, "--init", help="LVSM model (or run) directory to start from"),
     steps: int | None = _STEPS,
     resume: bool = _RESUME,
+    overwrite: bool = _OVERWRITE,
     overrides: list[str] | None = _OVERRIDES,
     cpu: bool = _CPU,
     threads: int | None = _THREADS,
@@ -162,7 +166,7 @@ def lvsm_command(
         )
         if print_config:
             return _print(config)
-        prepare_run(config, out=out, resume=resume)
+        prepare_run(config, out=out, resume=resume, overwrite=overwrite)
         task = LVSMTask(config)
     except (ValueError, FileNotFoundError) as err:
         raise typer.BadParameter(str(err)) from None

@@ -145,12 +145,14 @@ def z3d_command(
     backbone: Path | None = typer.Option(None, "--backbone", help="z3d directory of the frozen 3DFM"),
     features: Path | None = typer.Option(None, "--features", help="feature cache from `z3d features`"),
     resume: bool = typer.Option(False, "--resume", help="continue from the latest checkpoint in --out"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="start over in a non-empty --out"),
     overrides: list[str] | None = typer.Option(None, "--set", help="dotted override key=value (repeatable)"),
     cpu: bool = typer.Option(False, "--cpu", help="train on the CPU even when a GPU is present"),
     threads: int | None = typer.Option(None, "--threads", min=1, help="torch CPU threads"),
     print_config: bool = typer.Option(False, "--print-config", help="print the resolved config and exit"),
 ) -> None:
     """Train Z3D (stage 1: 1 -> 1; stage 2: 2 -> 4 from stage-1 weights) with accelerate."""
+    from z3d.train.loop import claim_run_dir
     from z3d.train.z3d_task import run_z3d_training
     from z3d.utils.config import config_to_dict
     from z3d.utils.runtime import RuntimeConfig, setup_runtime
@@ -170,6 +172,10 @@ def z3d_command(
     if print_config:
         typer.echo(json.dumps(config_to_dict(run_config), indent=2))
         return
+    try:
+        claim_run_dir(out, resume=resume, overwrite=overwrite)
+    except ValueError as err:
+        raise typer.BadParameter(str(err)) from None
     if run_config.stage == 2 and not run_config.init and not resume:
         typer.echo("warning: stage 2 without --init (the paper found 2->4 from scratch unstable)", err=True)
     setup_runtime(RuntimeConfig(seed=run_config.train.seed, num_threads=threads))

@@ -32,7 +32,7 @@ from z3d.eval.methods import (
     Z3DMethod,
 )
 
-__all__ = ["MethodSources", "build_methods", "method_sources"]
+__all__ = ["MethodSources", "build_methods", "checkpoint_identity", "method_sources"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -70,6 +70,15 @@ def method_sources(
         )
     pipeline_dir, backbone_dir = resolve_pipeline(checkpoint)
     return MethodSources(backbone=backbone_dir, z3d=pipeline_dir, dd=dd, lvsm=lvsm)
+
+
+def checkpoint_identity(sources: MethodSources, names: tuple[str, ...]) -> dict[str, str]:
+    """Digest of each model the methods ``names`` use (the backbone always): a run's checkpoint."""
+    from z3d.eval.runner import model_digest
+
+    used = {"backbone": sources.backbone, "z3d": sources.z3d if Z3D in names else None,
+            "dd": sources.dd if DD in names else None, "lvsm": sources.lvsm if LVSM in names else None}  # fmt: skip
+    return {role: model_digest(directory) for role, directory in used.items() if directory is not None}
 
 
 def build_methods(

@@ -22,6 +22,14 @@ Ground truth (``gt``): ``true`` uses the dataset's depth; ``3dfm`` the 3DFM's de
 real target images seen after the sources (DECISIONS §15), on the pixels where the dataset
 has depth; the oracle is then the ground truth itself and is skipped.
 
+Run identity: ``out/run.json`` holds what defines the run (:func:`run_identity`: methods,
+protocol, ground truth, data root and split, seed, alignment and point-cloud protocol, plus
+the caller's fields such as the checkpoint's digest, steps and samples). A rerun into the same
+``out`` resumes only when they are equal; otherwise it is refused naming the differing
+fields, and ``overwrite=True`` starts over. Which samples are scored (buckets, caps) is not
+part of the identity: each sample's numbers do not depend on it (see ``EvalConfig.seed``), and
+:func:`evaluate` returns the rows of the samples it was asked for.
+
 Outputs in ``out``: ``samples.jsonl`` (one line per sample and method, appended and flushed
 as they finish; a rerun skips the pairs already there and drops a torn last line),
 ``predictions/<sample>.npz`` for the first ``save_predictions`` samples of each bucket (the
@@ -31,6 +39,7 @@ input of ``z3d figures``), and :func:`summarize` writes the means and tables.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import logging
 import os
@@ -72,11 +81,14 @@ __all__ = [
     "DEFAULT_QUERY_POINTS",
     "HOLE_FRACTION",
     "MIN_REGION_PIXELS",
+    "RUN_NAME",
     "SAMPLES_NAME",
     "EvalConfig",
     "GroundTruth",
     "evaluate",
     "iter_samples",
+    "model_digest",
+    "run_identity",
     "read_results",
     "sample_id",
     "sample_seed",
@@ -87,6 +99,9 @@ GroundTruth = Literal["true", "3dfm"]
 MIN_REGION_PIXELS = 100  # fewer seen / unseen pixels in a sample: no region metric for it
 SAMPLES_NAME = "samples.jsonl"
 PREDICTIONS_DIR = "predictions"
+RUN_NAME = "run.json"
+# What a run writes into its directory (removed by ``overwrite=True``; nothing else is touched).
+RUN_OUTPUTS = (SAMPLES_NAME, PREDICTIONS_DIR, RUN_NAME, "summary.json", "table.md", "table.tex", "figures", "exports")
 _PROTOCOLS = {"1to1": (1, 1), "2to4": (2, 4)}
 DEFAULT_QUERY_POINTS = 20_000  # point-cloud NN queries per direction (PointCloudConfig.max_query_points)
 
@@ -359,6 +374,99 @@ def _record(sample: Z3DSample, sid: str, bucket: str, gt, outputs: dict[str, tup
     )
 
 
+# -- run identity -----------------------------------------------------------------------------
+def model_digest(directory: str | Path) -> str:
+    """A digest of a model directory's ``config.json`` and weights (``*.safetensors``), in name order.
+
+    Two directories with the same digest hold the same model, wherever they are.
+    """
+    directory = Path(directory)
+    files = [directory / "config.json", *sorted(directory.glob("*.safetensors"))]
+    digest = hashlib.blake2b(digest_size=16)
+    for path in files:
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: missing (not a saved model directory?)")
+        digest.update(path.name.encode() + b"\0")
+        with open(path, "rb") as f:
+            while chunk := f.read(1 << 22):
+                digest.update(chunk)
+    return digest.hexdigest()
+
+
+def run_identity(
+    config: EvalConfig, *, methods: Sequence[str], root: str | Path, extra: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """What defines an evaluation run: equal identities give equal rows for every sample.
+
+    ``extra`` adds the caller's run-defining fields (the checkpoint's digest, ``num_steps``,
+    ``samples``, ...); a new one (a future ``solver``) is one more key.
+    """
+    from z3d.utils.config import config_to_dict
+
+    identity: dict[str, Any] = {
+        "methods": list(methods),
+        "protocol": config.protocol,
+        "gt": config.gt,
+        "data_root": str(Path(root).resolve()),
+        "split": config.split,
+        "seed": config.seed,
+        "resolution": None if config.resolution is None else list(config.resolution),
+        "alignment": config_to_dict(config.alignment),
+        "pointcloud": config_to_dict(config.pointcloud),
+    }
+    identity.update(extra or {})
+    return json.loads(json.dumps(identity))  # JSON-normal (tuples -> lists), as stored
+
+
+def _differences(saved: dict[str, Any], identity: dict[str, Any]) -> list[str]:
+    return sorted(k for k in set(saved) | set(identity) if saved.get(k, "<absent>") != identity.get(k, "<absent>"))
+
+
+def _short(value: Any) -> str:
+    text = json.dumps(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def claim_run_dir(out: str | Path, identity: dict[str, Any], *, overwrite: bool = False) -> None:
+    """Make ``out`` hold the run ``identity``: resume the same run, refuse another one.
+
+    Raises:
+        ValueError: ``out`` holds another run (naming the differing fields), or results
+            without a ``run.json`` (an unknown run); ``overwrite`` removes the runner's own
+            outputs (``RUN_OUTPUTS``) and starts over.
+    """
+    import shutil
+
+    from z3d.utils.io import read_json_object, write_json_atomic
+
+    out = Path(out)
+    path = out / RUN_NAME
+    if overwrite:
+        for name in RUN_OUTPUTS:
+            target = out / name
+            if target.is_dir():
+                shutil.rmtree(target)
+            elif target.exists():
+                target.unlink()
+    if path.is_file():
+        saved = read_json_object(path)
+        diff = _differences(saved, identity)
+        if diff:
+            detail = "; ".join(f"{k}: {_short(saved.get(k))} -> {_short(identity.get(k))}" for k in diff)
+            raise ValueError(
+                f"{path}: --out holds another run (differs in {', '.join(diff)}: {detail}); "
+                "pass --overwrite to start over, or another --out"
+            )
+        return
+    leftovers = [name for name in (SAMPLES_NAME, PREDICTIONS_DIR) if (out / name).exists()]
+    if leftovers:
+        raise ValueError(
+            f"{out}: holds {', '.join(leftovers)} but no {RUN_NAME}, so what run they belong to is unknown; "
+            "pass --overwrite to start over, or another --out"
+        )
+    write_json_atomic(path, identity)
+
+
 def evaluate(
     methods: Sequence[EvalMethod],
     root: str | Path,
@@ -367,8 +475,10 @@ def evaluate(
     config: EvalConfig,
     backbone: torch.nn.Module | None = None,
     progress: Callable[[int, int], None] | None = None,
+    identity: dict[str, Any] | None = None,
+    overwrite: bool = False,
 ) -> list[dict[str, Any]]:
-    """Run every method on every sample; returns all rows of ``out/samples.jsonl``.
+    """Run every method on every sample; returns the rows of the planned samples and methods.
 
     Args:
         methods: the methods, with distinct names.
@@ -377,6 +487,11 @@ def evaluate(
         config: the protocol.
         backbone: the 3DFM, needed for ``gt='3dfm'``.
         progress: called with ``(done, total)`` after each sample.
+        identity: the caller's run-defining fields (``run_identity``'s ``extra``).
+        overwrite: start over in an ``out`` that holds another run.
+
+    Raises:
+        ValueError: ``out`` holds another run and not ``overwrite`` (see :func:`claim_run_dir`).
     """
     names = [m.name for m in methods]
     if len(set(names)) != len(names):
@@ -392,11 +507,6 @@ def evaluate(
             return joint_3dfm_depth(backbone, src, tgt, scale=scale, bf16=True)
 
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / SAMPLES_NAME
-    rows = read_results(path)
-    _rewrite(path, rows)  # drops a torn last line before appending
-    done = {(r["sample_id"], r["method"]) for r in rows}
     plan = _plan(root, config)
     total = _plan_size(plan)
     if total == 0:
@@ -404,10 +514,19 @@ def evaluate(
             f"{Path(root) / config.split}: no mined {config.protocol} sequences in buckets {config.buckets} "
             f"(run `z3d data mine --root {root}`)"
         )
+    out.mkdir(parents=True, exist_ok=True)
+    claim_run_dir(out, run_identity(config, methods=[m.name for m in methods], root=root, extra=identity),
+                  overwrite=overwrite)  # fmt: skip
+    path = out / SAMPLES_NAME
+    rows = read_results(path)
+    _rewrite(path, rows)  # drops a torn last line before appending
+    done = {(r["sample_id"], r["method"]) for r in rows}
+    planned: set[str] = set()
     saved: dict[str, int] = {}
     with open(path, "a") as handle:
         for i, (bucket, sample) in enumerate(_plan_samples(plan)):
             sid = sample_id(sample.meta)
+            planned.add(sid)
             todo = [m for m in methods if (sid, m.name) not in done]
             keep_record = saved.get(bucket, 0) < config.save_predictions
             record_path = out / PREDICTIONS_DIR / f"{sid}.npz"
@@ -421,7 +540,8 @@ def evaluate(
                 )  # fmt: skip
             if progress is not None:
                 progress(i + 1, total)
-    return rows
+    wanted = {m.name for m in methods}
+    return [r for r in rows if r["sample_id"] in planned and r["method"] in wanted]
 
 
 def _run_sample(methods, sample, sid, bucket, *, config, pseudo_gt, handle, done, record_path):

@@ -4,6 +4,18 @@ A model family plugs in through :class:`TrainTask`; the loop owns the optimiser,
 schedule, EMA, gradient accumulation, mixed precision, logging, validation, atomic
 checkpoints and exact resumption (see ``sampler.py`` for why the data order and the noise
 do not depend on the number of processes).
+
+A run directory belongs to one run: :func:`claim_run_dir` refuses a non-empty one unless the
+call resumes it (``--resume``) or starts over (``--overwrite``, which removes the run's own
+files, ``RUN_OUTPUTS``, and nothing else).
+
+Checkpoints hold no pickle that could run code: accelerate writes the model (safetensors),
+the optimiser and the RNG states (read back with ``weights_only=True``); the loop itself
+writes the EMA (``ema.safetensors``) and the LR schedule (``scheduler.json``) instead of
+registering them with accelerate, whose custom-object loader unpickles with
+``weights_only=False``. A ``custom_checkpoint_*.pkl`` in a checkpoint is never unpickled
+with code execution: an older checkpoint's are read with ``weights_only=True`` (plain
+tensors and numbers only), anything else in them is refused.
 """
 
 from __future__ import annotations
@@ -133,6 +145,47 @@ def _loader(
     )
 
 
+RUN_OUTPUTS = ("checkpoints", "history.jsonl", "logs", "model", "run_config.json")
+_TRAINED_OUTPUTS = ("checkpoints", "history.jsonl", "logs", "model")  # run_config.json comes first
+EMA_NAME = "ema.safetensors"
+SCHEDULER_NAME = "scheduler.json"
+_LEGACY_CUSTOM = ("custom_checkpoint_0.pkl", "custom_checkpoint_1.pkl")  # (scheduler, EMA)
+
+
+def claim_run_dir(out_dir: str | Path, *, resume: bool, overwrite: bool) -> None:
+    """Refuse a non-empty run directory unless ``resume``; ``overwrite`` clears the run's own files.
+
+    Raises:
+        ValueError: naming the directory and what it holds.
+    """
+    import shutil
+
+    from z3d.utils.io import is_nonempty
+
+    out_dir = Path(out_dir)
+    if int(os.environ.get("RANK", "0")) != 0:
+        return  # under a distributed launch rank 0 decides (the others would see its new files)
+    if resume and overwrite:
+        raise ValueError("--resume, --overwrite: give one (continue the run, or start it over)")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"--out: {out_dir} exists and is not a directory")
+    if resume or not is_nonempty(out_dir):
+        return
+    if not overwrite:
+        held = sorted(p.name for p in out_dir.iterdir())
+        shown = ", ".join(held[:5]) + (", ..." if len(held) > 5 else "")
+        raise ValueError(
+            f"--out: {out_dir} is not empty (holds {shown}); pass --resume to continue its run, "
+            "--overwrite to start over, or another --out"
+        )
+    for name in RUN_OUTPUTS:
+        target = out_dir / name
+        if target.is_dir():
+            shutil.rmtree(target)
+        elif target.exists():
+            target.unlink()
+
+
 def list_checkpoints(out_dir: str | Path) -> list[Path]:
     """A run's complete checkpoints, oldest first.
 
@@ -146,7 +199,70 @@ def _latest_checkpoint(out_dir: Path) -> Path | None:
     return ckpts[-1] if ckpts else None
 
 
-def _save_checkpoint(acc, out_dir: Path, step: int, keep: int) -> None:
+def _save_extra_state(directory: Path, scheduler, ema: EMA) -> None:
+    """The EMA as safetensors (decay and update count in its metadata), the schedule as JSON."""
+    from safetensors.torch import save_file
+
+    from z3d.utils.io import file_mode
+
+    meta = {"decay": repr(float(ema.decay)), "num_updates": str(int(ema.num_updates))}
+    save_file({k: v.detach().cpu().contiguous() for k, v in ema.shadow.items()}, str(directory / EMA_NAME), metadata=meta)
+    (directory / EMA_NAME).chmod(file_mode())
+    (directory / SCHEDULER_NAME).write_text(json.dumps(scheduler.state_dict()) + "\n")
+
+
+def _load_extra_state(directory: Path, scheduler, ema: EMA) -> None:
+    """Restore the EMA and the schedule without unpickling anything that could run code."""
+    from safetensors import safe_open
+
+    ema_path, sched_path = directory / EMA_NAME, directory / SCHEDULER_NAME
+    if ema_path.is_file() and sched_path.is_file():
+        with safe_open(str(ema_path), framework="pt") as f:
+            meta = f.metadata() or {}
+            shadow = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open is not a mapping)
+        try:
+            state = {"decay": float(meta["decay"]), "num_updates": int(meta["num_updates"]), "shadow": shadow}
+            ema.load_state_dict(state)
+            scheduler.load_state_dict(json.loads(sched_path.read_text()))
+        except (KeyError, ValueError, TypeError, json.JSONDecodeError) as err:
+            raise ValueError(f"{directory}: {EMA_NAME} / {SCHEDULER_NAME}: malformed ({err})") from None
+        return
+    legacy = [directory / name for name in _LEGACY_CUSTOM]
+    if not all(p.is_file() for p in legacy):
+        raise FileNotFoundError(f"{directory}: missing {EMA_NAME} / {SCHEDULER_NAME} (not a complete checkpoint)")
+    import pickle
+
+    states = []
+    for path in legacy:  # an older checkpoint: plain tensors and numbers only, never code
+        try:
+            states.append(torch.load(str(path), map_location="cpu", weights_only=True))
+        except (pickle.UnpicklingError, RuntimeError, EOFError, OSError) as err:
+            raise ValueError(
+                f"{path}: refused (holds objects other than tensors and numbers; it is never unpickled "
+                f"with code execution): {' '.join(str(err).split())[:200]}"
+            ) from None
+    scheduler.load_state_dict(states[0])
+    ema.load_state_dict(states[1])
+
+
+def _load_checkpoint(acc, checkpoint: Path, scheduler, ema: EMA) -> None:
+    """``acc.load_state`` of the checkpoint's accelerate files (no custom pickles), then the EMA and schedule.
+
+    accelerate insists that the ``custom_checkpoint_*.pkl`` files match its registered objects
+    and would unpickle them with code execution, so it reads a view of the checkpoint without them.
+    """
+    import re
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix=".z3d_ckpt_") as view:
+        for entry in checkpoint.iterdir():
+            if not re.fullmatch(r"custom_checkpoint_\d+\.pkl", entry.name):
+                os.symlink(entry.resolve(), Path(view) / entry.name)
+        acc.load_state(view)
+    _load_extra_state(checkpoint, scheduler, ema)
+
+
+def _save_checkpoint(acc, out_dir: Path, step: int, keep: int, scheduler, ema: EMA) -> None:
     final = out_dir / "checkpoints" / f"step_{step:08d}"
     tmp = final.with_name(final.name + ".tmp")
     if acc.is_main_process:
@@ -155,6 +271,7 @@ def _save_checkpoint(acc, out_dir: Path, step: int, keep: int) -> None:
     acc.save_state(str(tmp))
     acc.wait_for_everyone()
     if acc.is_main_process:
+        _save_extra_state(tmp, scheduler, ema)
         os.replace(tmp, final)  # a checkpoint directory exists only once complete
         for old in list_checkpoints(out_dir)[:-keep]:
             shutil.rmtree(old, ignore_errors=True)
@@ -166,12 +283,13 @@ def _mean_across(acc, value: torch.Tensor) -> float:
 
 
 def _prepare(task: TrainTask, config: TrainConfig, acc):
-    """The model, optimiser, schedule and EMA of a run, registered so a checkpoint restores all four."""
+    """The model, optimiser, schedule and EMA of a run (a checkpoint restores all four)."""
     model = task.build_model()
     optimizer, scheduler = build_optimizer(model, config.optim, total_steps=config.steps)
     model, optimizer = acc.prepare(model, optimizer)
     ema = EMA(acc.unwrap_model(model), decay=config.ema_decay)
-    acc.register_for_checkpointing(scheduler, ema)
+    # The scheduler and EMA are checkpointed by the loop (safetensors / JSON), not registered
+    # with accelerate (see the module docstring).
     return model, optimizer, scheduler, ema
 
 
@@ -195,11 +313,17 @@ def train(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     out_dir = Path(out_dir)
+    is_rank0 = int(os.environ.get("RANK", "0")) == 0
+    if is_rank0 and not resume and (held := [n for n in _TRAINED_OUTPUTS if (out_dir / n).exists()]):
+        raise ValueError(
+            f"--out: {out_dir} holds another run's {', '.join(held)}; pass --resume to continue it "
+            "or --overwrite to start over"
+        )
     acc = build_accelerator(config, cpu=cpu)
     model, optimizer, scheduler, ema = _prepare(task, config, acc)
     step, history_path = 0, out_dir / "history.jsonl"
     if resume and (ckpt := _latest_checkpoint(out_dir)) is not None:
-        acc.load_state(str(ckpt))
+        _load_checkpoint(acc, ckpt, scheduler, ema)
         step = int(ckpt.name.split("_")[1])
     history = (
         [tuple(json.loads(line)) for line in history_path.read_text().splitlines()]
@@ -275,7 +399,7 @@ def train(
                 if writer is not None:
                     writer.add_scalar("val/loss", val, step)
             if config.ckpt_every and step % config.ckpt_every == 0 and step < config.steps:
-                _save_checkpoint(acc, out_dir, step, config.keep_checkpoints)
+                _save_checkpoint(acc, out_dir, step, config.keep_checkpoints, scheduler, ema)
     model_dir = out_dir / "model"
     if acc.is_main_process:
         _export_ema(task, acc, model, ema, model_dir)
@@ -313,8 +437,8 @@ def export_checkpoint(
     ended at that step, before any later update. Runs on the CPU.
     """
     acc = build_accelerator(config, cpu=True)
-    model, _, _, ema = _prepare(task, config, acc)
-    acc.load_state(str(checkpoint))
+    model, _, scheduler, ema = _prepare(task, config, acc)
+    _load_checkpoint(acc, Path(checkpoint), scheduler, ema)
     _export_ema(task, acc, model, ema, Path(directory))
     return Path(directory)
 
