@@ -80,5 +80,7 @@ def test_cli_bundle_packs_models_and_scenes(eval_bundle, eval_world, tmp_path):
     assert len(scenes) == 2 and (out.root / "scenes" / "ATTRIBUTION.md").is_file()
     header = read_scene_header(scenes[0])
     assert header.sequences and "ldi" not in header.arrays and "instance" not in header.arrays
-    result = CliRunner().invoke(app, [*args[:4], str(tmp_path / "nowhere")])
+    result = CliRunner().invoke(app, args)  # a written bundle is never replaced unasked
+    assert result.exit_code == 2 and "--overwrite" in result.output
+    result = CliRunner().invoke(app, ["bundle", "--out", str(tmp_path / "b2"), "--backbone", str(tmp_path / "nowhere")])
     assert result.exit_code != 0 and "nowhere" in result.output

@@ -35,7 +35,7 @@ from torch import nn
 
 from z3d.backbones.checkpoint import load_pretrained, load_state_dict_into, read_state_dict
 from z3d.backbones.checkpoint import save_pretrained as save_backbone
-from z3d.backbones.preprocess import PreprocessMode, preprocess_images
+from z3d.backbones.preprocess import PreprocessMode, preprocess_images, to_rgb
 from z3d.geometry.cameras import (
     camera_centers,
     similarity_fit,
@@ -250,7 +250,7 @@ def read_source_images(images: Sequence[ImageInput], *, field: str = "images") -
         try:
             with Image.open(path) as img:
                 img.load()
-                pils.append(img.copy())
+                pils.append(to_rgb(img))  # 16-bit grey by its real range, not clipped white
         except Exception as err:  # PIL raises many types for corrupt files
             raise ValueError(
                 f"{field}[{idx}]: {path}: cannot read image ({type(err).__name__}: {err})"

@@ -122,5 +122,5 @@ def test_cli_analyze_layers_smoke(backbone: VGGT, tmp_path: Path) -> None:
     assert len(rows) == 14 * 2 + 1 and rows[-1][ABS_REL_VS_FULL] == 0.0
     assert (out / "layers.md").read_text().startswith("# Layer-subset analysis (VGGT)")
     assert (out / "layers.png").stat().st_size > 0
-    bad = CliRunner().invoke(app, [*args, "--fill", "nearest"])
+    bad = CliRunner().invoke(app, [*args[:-1], str(tmp_path / "out2"), "--fill", "nearest"])
     assert bad.exit_code == 1 and "fill_modes" in bad.output

@@ -36,8 +36,37 @@ def _open_rgb(path: str | Path) -> Image.Image:
     return _as_rgb(img)
 
 
+_SIXTEEN_BIT_MODES = ("I;16", "I;16L", "I;16B", "I;16N")
+
+
+def to_rgb(img: Image.Image) -> Image.Image:
+    """8-bit RGB of any image: RGBA over white, high-bit-depth grey by its real range.
+
+    PIL's own ``convert("RGB")`` clips 16-bit and 32-bit grey to 255 (a white image): here a
+    16-bit image (and a 32-bit integer one whose values fit 16 bits) maps 0..65535 to 0..255
+    and a float one must lie in [0, 1]; anything else is refused.
+
+    Raises:
+        ValueError: a grey image whose values have no known range.
+    """
+    if img.mode in _SIXTEEN_BIT_MODES or img.mode in ("I", "F"):
+        arr = np.asarray(img, dtype=np.float64)
+        lo, hi = (float(arr.min()), float(arr.max())) if arr.size else (0.0, 0.0)
+        top = 1.0 if img.mode == "F" else 65535.0
+        if not (np.isfinite(arr).all() and lo >= 0.0 and hi <= top):
+            raise ValueError(
+                f"image mode {img.mode}: values in [{lo:g}, {hi:g}] are outside [0, {top:g}] "
+                "(save it as 8-bit or 16-bit grey, or RGB)"
+            )
+        grey = np.round(arr * (255.0 / top)).astype(np.uint8)  # [H, W]
+        return Image.fromarray(grey).convert("RGB")
+    return _as_rgb(img)
+
+
 def _as_rgb(img: Image.Image) -> Image.Image:
     """RGB, with RGBA composited onto an opaque white background first."""
+    if img.mode in _SIXTEEN_BIT_MODES or img.mode in ("I", "F"):
+        return to_rgb(img)
     if img.mode == "RGBA":
         background = Image.new("RGBA", img.size, (255, 255, 255, 255))
         img = Image.alpha_composite(background, img)

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import typer
 
+from z3d.cli.errors import wrap_commands
+
 app = typer.Typer(
     name="analyze",
     help="Analyses of a frozen 3DFM: which DPT taps carry the depth (supplement §5).",
@@ -38,6 +40,7 @@ def layers(
     batch_size: int = typer.Option(4, "--batch-size", min=1, help="samples per batch"),
     seed: int = typer.Option(0, "--seed", help="seed of the per-item generators"),
     device: str = typer.Option("cpu", "--device", help="torch device"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="write into a non-empty --out"),
 ) -> None:
     """Decode target tokens through every subset of the DPT taps with each fill mode; table + figure."""
     from rich.progress import Progress
@@ -49,8 +52,9 @@ def layers(
     from z3d.eval.metrics import ALIGN_MODES, AlignmentConfig
     from z3d.probes.layers import LayerAnalysisConfig, analyze_layers, layer_figure, layer_table_markdown
     from z3d.probes.ldi_task import spread_indices
-    from z3d.utils.io import atomic_path, write_json_atomic
+    from z3d.utils.io import atomic_path, check_output_dir, write_json_atomic
 
+    check_output_dir(out, overwrite=overwrite)
     if align not in ALIGN_MODES:
         raise typer.BadParameter(f"--align: {align!r} is not one of {ALIGN_MODES}")
     try:
@@ -98,3 +102,6 @@ def layers(
     layer_figure(rows, out / "layers.png", title=f"{name}: depth from subsets of the DPT taps")
     typer.echo(table, nl=False)
     typer.echo(f"wrote {out / 'layers.md'}, {out / 'layers.json'} and {out / 'layers.png'}", err=True)
+
+
+wrap_commands(app)  # bad input: one line naming the file and field, exit 2 (z3d.cli.errors)

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import typer
 
+from z3d.cli.errors import one_line_errors
+
 
 def pack_scenes(src_root: Path, dst_root: Path, *, split: str = "test") -> list[Path]:
     """Copy the mined scenes of ``src_root/split`` without LDI / instance arrays, plus attribution.
@@ -30,8 +32,9 @@ def pack_scenes(src_root: Path, dst_root: Path, *, split: str = "test") -> list[
     return written
 
 
+@one_line_errors
 def bundle(
-    out: Path = typer.Option(..., "--out", help="bundle directory to write (replaced)"),
+    out: Path = typer.Option(..., "--out", help="bundle directory to write (non-empty: needs --overwrite)"),
     backbone: Path = typer.Option(..., "--backbone", help="z3d backbone directory"),
     z3d_1to1: Path | None = typer.Option(None, "--z3d-1to1", help="Z3D stage-1 model directory"),
     z3d_2to4: Path | None = typer.Option(None, "--z3d-2to4", help="Z3D stage-2 model directory"),
@@ -40,10 +43,12 @@ def bundle(
     lvsm: Path | None = typer.Option(None, "--lvsm", help="LVSM model directory"),
     scenes: Path | None = typer.Option(None, "--scenes", help="mined dataset root whose test scenes to ship"),
     fp16: bool = typer.Option(True, "--fp16/--fp32", help="store floating weights as float16"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace a non-empty --out"),
 ) -> None:
     """Write a model bundle (see z3d.zoo): one backbone, the models, optionally demo scenes."""
     import torch
 
+    from z3d.utils.io import check_output_dir
     from z3d.zoo import write_bundle
 
     models = {
@@ -54,6 +59,7 @@ def bundle(
         if v is not None
     }  # fmt: skip
     try:
+        check_output_dir(out, overwrite=overwrite)
         result = write_bundle(out, backbone=backbone, models=models, dtype=torch.float16 if fp16 else None)
         if scenes is not None:
             pack_scenes(scenes, result.root / "scenes")

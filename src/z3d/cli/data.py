@@ -6,6 +6,8 @@ from pathlib import Path
 
 import typer
 
+from z3d.cli.errors import wrap_commands
+
 app = typer.Typer(
     help="Scenes in the common format: convert raw datasets, compute overlap and mine view sequences.",
     no_args_is_help=True,
@@ -73,19 +75,31 @@ def mine(
     if not scene_dirs:
         typer.echo(f"no scenes under {root}", err=True)
         raise typer.Exit(1)
+    from z3d.cli.errors import format_error
+
     totals: dict[str, int] = {}
+    failed: list[str] = []
     with Progress() as progress:
         task = progress.add_task("mining", total=len(scene_dirs))
         for scene_dir in scene_dirs:
             progress.update(task, description=f"mining {scene_dir.parent.name}/{scene_dir.name}")
-            counts = mine_scene(
-                scene_dir, overlap_config=ocfg, mining_config=mcfg, recompute_overlap=recompute, device=device
-            )
+            try:  # one bad scene is reported; the others are still mined
+                counts = mine_scene(
+                    scene_dir, overlap_config=ocfg, mining_config=mcfg, recompute_overlap=recompute, device=device
+                )
+            except (ValueError, KeyError, OSError) as err:
+                failed.append(format_error(err))
+                counts = {}
             for key, count in counts.items():
                 totals[key] = totals.get(key, 0) + count
             progress.advance(task)
     summary = ", ".join(f"{key}: {count}" for key, count in sorted(totals.items()))
-    typer.echo(f"mined {len(scene_dirs)} scenes ({summary})")
+    typer.echo(f"mined {len(scene_dirs) - len(failed)} scenes ({summary})")
+    if failed:
+        for line in failed:
+            typer.echo(f"error: {line}", err=True)
+        typer.echo(f"error: {len(failed)} of {len(scene_dirs)} scenes failed; the others were mined", err=True)
+        raise typer.Exit(2)
 
 
 @app.command("convert")
@@ -124,3 +138,6 @@ def convert(
         raise typer.Exit(2) from None
     count = len(written) if isinstance(written, list) else "the"
     typer.echo(f"converted {count} {name} scenes into {out}; next: z3d data mine --root {out}")
+
+
+wrap_commands(app)  # bad input: one line naming the file and field, exit 2 (z3d.cli.errors)

@@ -13,30 +13,37 @@ from __future__ import annotations
 import functools
 import os
 from collections.abc import Callable
+from contextvars import ContextVar
 from typing import Any
 
-import click
 import typer
 
-__all__ = ["EXIT_BAD_INPUT", "debug_enabled", "format_error", "one_line_errors", "wrap_commands"]
+__all__ = ["EXIT_BAD_INPUT", "debug_enabled", "format_error", "one_line_errors", "set_debug", "wrap_commands"]
 
 EXIT_BAD_INPUT = 2
 DEBUG_ENV = "Z3D_DEBUG"
 _USER_ERRORS = (ValueError, KeyError, OSError)
+# Set by the root command's --debug for the invocation in progress (a context variable, so an
+# invocation never sees another's flag).
+_DEBUG: ContextVar[bool] = ContextVar("z3d_debug", default=False)
+
+
+def set_debug(enabled: bool) -> None:
+    """Record the root command's ``--debug`` for this invocation."""
+    _DEBUG.set(bool(enabled))
 
 
 def debug_enabled() -> bool:
     """``--debug`` on the root command, or ``Z3D_DEBUG`` set to a true value."""
     if os.environ.get(DEBUG_ENV, "").strip().lower() in ("1", "true", "yes", "on"):
         return True
-    ctx = click.get_current_context(silent=True)
-    return bool(ctx is not None and ctx.find_root().meta.get("z3d.debug"))
+    return _DEBUG.get()
 
 
 def format_error(err: BaseException) -> str:
     """The one line shown for ``err`` (the file and field come first in the project's messages)."""
-    if isinstance(err, click.BadParameter):
-        text = err.format_message()
+    if isinstance(err, typer.BadParameter):
+        text = err.message or err.format_message()
     elif isinstance(err, KeyError) and err.args:
         text = str(err.args[0])
     elif isinstance(err, OSError) and err.filename is not None and str(err.filename) not in str(err.args[-1]):
@@ -55,9 +62,9 @@ def one_line_errors(callback: Callable[..., Any]) -> Callable[..., Any]:
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return callback(*args, **kwargs)
-        except (typer.Exit, click.exceptions.Abort, click.exceptions.Exit):
+        except (typer.Exit, typer.Abort):
             raise
-        except (*_USER_ERRORS, click.BadParameter) as err:
+        except (*_USER_ERRORS, typer.BadParameter) as err:
             if debug_enabled():
                 raise
             typer.echo(f"error: {format_error(err)}", err=True)

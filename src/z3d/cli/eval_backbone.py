@@ -10,6 +10,8 @@ from pathlib import Path
 
 import typer
 
+from z3d.cli.errors import wrap_commands
+
 app = typer.Typer(
     name="eval",
     help="Evaluate trained models on the test splits.",
@@ -109,3 +111,6 @@ def backbone(
                 "results": results,
             },
         )
+
+
+wrap_commands(app)  # bad input: one line naming the file and field, exit 2 (z3d.cli.errors)

@@ -11,6 +11,7 @@ from pathlib import Path
 import typer
 
 from z3d.cli import eval_backbone
+from z3d.cli.errors import wrap_commands
 
 app = typer.Typer(
     name="eval",
@@ -224,3 +225,6 @@ def compare(
     typer.echo(format_comparisons(results))
     if json_out is not None:
         write_json_atomic(json_out, [{"label": label, **c.to_dict()} for label, c in results])
+
+
+wrap_commands(app)  # bad input: one line naming the file and field, exit 2 (z3d.cli.errors)

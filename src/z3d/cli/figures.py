@@ -15,6 +15,8 @@ from pathlib import Path
 
 import typer
 
+from z3d.cli.errors import one_line_errors
+
 _UNCERTAINTY_METHOD = "Z3D"
 
 
@@ -27,18 +29,22 @@ def _parse_methods(methods: str | None) -> list[str] | None:
     return names
 
 
+@one_line_errors
 def figures(
     eval_dir: Path = typer.Option(..., "--eval-dir", help="evaluation output holding predictions/*.npz"),
     out: Path | None = typer.Option(None, "--out", help="figure directory (default: EVAL_DIR/figures)"),
     methods: str | None = typer.Option(None, "--methods", help="comma-separated methods (default: all)"),
     max_rows: int = typer.Option(4, "--max-rows", min=1, help="most rows per figure"),
     export: bool = typer.Option(False, "--export/--no-export", help="also write depth PNGs and PLYs"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="write into a non-empty --out"),
 ) -> None:
     """Draw the qualitative, gradient, point-cloud and uncertainty figures of an evaluation."""
     from z3d.eval.export import export_record
     from z3d.eval.figures import gradient_maps, pointcloud_renders, qualitative_grid, uncertainty_map
     from z3d.eval.records import load_record
+    from z3d.utils.io import check_output_dir
 
+    check_output_dir(eval_dir / "figures" if out is None else out, overwrite=overwrite)
     pred_dir = eval_dir / "predictions"
     files = sorted(pred_dir.glob("*.npz")) if pred_dir.is_dir() else []
     if not files:

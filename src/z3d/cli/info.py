@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from z3d.cli.errors import one_line_errors
 
+
+@one_line_errors
 def info() -> None:
     """Print z3d, torch and device facts."""
     import torch

@@ -25,7 +25,7 @@ from z3d.cli import (
     train_z3d,
     world,
 )
-from z3d.cli.errors import wrap_commands
+from z3d.cli.errors import set_debug, wrap_commands
 
 app = typer.Typer(
     name="z3d",
@@ -38,13 +38,12 @@ app = typer.Typer(
 
 @app.callback()
 def _root(
-    ctx: typer.Context,
     debug: bool = typer.Option(
         False, "--debug", help="show the full traceback of an error (also: Z3D_DEBUG=1)"
     ),
 ) -> None:
     """Zero-Shot Novel Depth Synthesis: depth at cameras nobody photographed."""
-    ctx.meta["z3d.debug"] = debug
+    set_debug(debug)
 
 
 app.command("bundle")(bundle.bundle)

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import typer
 
+from z3d.cli.errors import wrap_commands
+
 app = typer.Typer(
     name="probe",
     help="Probes of a frozen 3DFM: the linear layered-depth (LDI) probe of paper §3.1.",
@@ -56,6 +58,7 @@ def ldi(
     ),
     seed: int = typer.Option(0, "--seed", help="seed of the data order"),
     cpu: bool = typer.Option(False, "--cpu", help="train on the CPU even when a GPU is present"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="start over in a non-empty --out"),
 ) -> None:
     """Train the linear LDI probe on a frozen backbone and write the paper's LDI table."""
     from dataclasses import replace
@@ -63,7 +66,11 @@ def ldi(
 
     from z3d.probes.ldi import LDIProbeConfig, ProbeLoss
     from z3d.probes.ldi_task import LDIDataConfig, LDIProbeTaskConfig, run_ldi_probe
+    from z3d.train.loop import claim_run_dir
+    from z3d.utils.io import check_output_dir
 
+    check_output_dir(out, overwrite=overwrite)
+    claim_run_dir(out / "train", resume=False, overwrite=overwrite)  # the probe's own training run
     if loss not in get_args(ProbeLoss):
         raise typer.BadParameter(f"--loss: {loss!r} is not one of {get_args(ProbeLoss)}")
     base = LDIProbeTaskConfig().train
@@ -91,3 +98,6 @@ def ldi(
         raise typer.Exit(1) from None
     typer.echo(report.markdown, nl=False)
     typer.echo(f"wrote {out / 'ldi.md'}, {out / 'ldi.json'} and the probe head {report.model_dir}", err=True)
+
+
+wrap_commands(app)  # bad input: one line naming the file and field, exit 2 (z3d.cli.errors)

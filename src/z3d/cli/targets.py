@@ -62,6 +62,16 @@ def _matrix(entry: dict, key: str, shape: tuple[int, int], where: str) -> np.nda
     return arr
 
 
+def _number(entry: dict, key: str, where: str) -> float:
+    """``entry[key]`` as a finite float; a string, null, bool or list is an error naming the field."""
+    value = entry.get(key)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{where}.{key}: expected a number, got {value!r}")
+    if not math.isfinite(value):
+        raise ValueError(f"{where}.{key}: must be finite, got {value!r}")
+    return float(value)
+
+
 def _size(entry: dict, where: str) -> tuple[int, int]:
     out = []
     for key in ("width", "height"):
@@ -170,17 +180,16 @@ def _parse_nerfstudio(doc: dict, path: Path, image_names: list[str]) -> TargetSe
                 raise ValueError(
                     f"{where}: missing intrinsics field {key!r} (neither in the frame nor global)"
                 )
-        fx = float(merged["fl_x"])
-        fy = float(merged.get("fl_y", fx))
+        fx = _number(merged, "fl_x", where)
+        fy = _number(merged, "fl_y", where) if "fl_y" in merged else fx
         # nerfstudio's pixel centres sit at +0.5; z3d's at integers.
-        K = np.array(
-            [[fx, 0.0, float(merged["cx"]) - 0.5], [0.0, fy, float(merged["cy"]) - 0.5], [0, 0, 1.0]]
-        )
+        cx, cy = _number(merged, "cx", where), _number(merged, "cy", where)
+        K = np.array([[fx, 0.0, cx - 0.5], [0.0, fy, cy - 0.5], [0, 0, 1.0]])
         if not np.isfinite(K).all():
             raise ValueError(f"{where}: intrinsics contain NaN or infinite values")
         validate_intrinsics(torch.from_numpy(K), field=f"{where}.K")
         sizes.append(_size({"width": merged.get("w"), "height": merged.get("h")}, f"{where} (w/h)"))
-        if any(float(merged.get(k, 0.0)) != 0.0 for k in ("k1", "k2", "k3", "p1", "p2")):
+        if any(_number(merged, k, where) != 0.0 for k in ("k1", "k2", "k3", "p1", "p2") if k in merged):
             notes.append(f"{file_name}: lens distortion ignored")
         names.append(Path(file_name).stem)
         poses.append(T)
@@ -368,7 +377,9 @@ def write_outputs(
                  "depth_color": f"{name}_depth_color.png"}  # fmt: skip
         np.save(directory / files["depth_npy"], depth)
         scaled = np.where(valid, np.round(depth * png_scale), 0)
-        Image.fromarray(np.clip(scaled, 0, 65535).astype(np.uint16)).save(directory / files["depth_png"])
+        # 0 = invalid or beyond range, as predictions.json says (never a saturated 65535).
+        stored = np.where(scaled <= 65535, scaled, 0).astype(np.uint16)
+        Image.fromarray(stored).save(directory / files["depth_png"])
         color = colorize(depth, valid=valid, invert=True)
         Image.fromarray(color).save(directory / files["depth_color"])
         row: dict[str, Any] = {

@@ -15,6 +15,8 @@ from typing import Any
 
 import typer
 
+from z3d.cli.errors import wrap_commands
+
 app = typer.Typer(
     name="train",
     help="Train z3d models (3D backbone, Z3D, baselines) with one accelerate loop.",
@@ -182,3 +184,6 @@ def backbone_export(
         typer.echo(f"z3d train backbone-export: {err}", err=True)
         raise typer.Exit(2) from None
     typer.echo(f"exported the EMA weights of {ckpt} to {out}")
+
+
+wrap_commands(app)  # bad input: one line naming the file and field, exit 2 (z3d.cli.errors)

@@ -24,6 +24,8 @@ from typing import Any
 
 import typer
 
+from z3d.cli.errors import one_line_errors
+
 RUN_CONFIG_NAME = "run_config.json"
 _SET_HELP = "dotted override key=value of the run config, e.g. train.batch_size=4 (repeatable)"
 
@@ -107,6 +109,7 @@ def _print(config: Any) -> None:
     typer.echo(json.dumps(config_to_dict(config), indent=2))
 
 
+@one_line_errors
 def dd_command(
     data: Path = _DATA,
     out: Path = _OUT,
@@ -144,6 +147,7 @@ def dd_command(
     _run(task, config, out=out, resume=resume, cpu=cpu, threads=threads)
 
 
+@one_line_errors
 def lvsm_command(
     data: Path = _DATA,
     out: Path = _OUT,

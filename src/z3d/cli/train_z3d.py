@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 
 import typer
 
+from z3d.cli.errors import one_line_errors
 from z3d.utils.io import read_json_object
 
 if TYPE_CHECKING:  # torch comes with the task module: imported inside the commands (fast --help)
@@ -136,6 +137,7 @@ def build_run_config(
 
 
 # -- commands ---------------------------------------------------------------------------------
+@one_line_errors
 def z3d_command(
     config: str = typer.Option(..., "--config", help="preset (toy, vggt1b) or a JSON config file"),
     out: Path = typer.Option(..., "--out", help="run directory: checkpoints, logs, history, model/"),
@@ -199,6 +201,7 @@ def _parse_resolution(text: str | None) -> tuple[int, int] | None:
     return parts[0], parts[1]
 
 
+@one_line_errors
 def features_command(
     backbone: Path = typer.Option(..., "--backbone", help="z3d directory of the frozen 3DFM"),
     data: Path = typer.Option(..., "--data", help="dataset root holding <split>/<scene>/"),
@@ -224,10 +227,13 @@ def features_command(
     from z3d.backbones.checkpoint import load_backbone, read_backbone_config
     from z3d.data.dataset import SceneDataset
     from z3d.data.scene import parse_sequence_key
-    from z3d.train.features import write_feature_cache
+    from z3d.train.features import PLAN_NAME, write_feature_cache
     from z3d.utils.config import config_to_dict
+    from z3d.utils.io import check_output_dir
 
     try:
+        if not (out / PLAN_NAME).is_file():  # a cache of another plan is refused by write_feature_cache
+            check_output_dir(out, overwrite=overwrite)
         num_sources, num_targets, _ = parse_sequence_key(setting)
         arch, backbone_config = read_backbone_config(backbone)
         dataset = SceneDataset(

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import typer
 
+from z3d.cli.errors import wrap_commands
+
 app = typer.Typer(
     name="world",
     help="The procedural toy world: furnished rooms rendered by ray casting.",
@@ -36,6 +38,7 @@ def generate(
     collections: str | None = typer.Option(
         None, "--collections", help="comma-separated furniture collections (default: the split's)"
     ),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace scenes that already exist"),
 ) -> None:
     """Render furnished rooms to the common scene format, in parallel, with a progress bar."""
     import logging
@@ -51,7 +54,8 @@ def generate(
         TimeRemainingColumn,
     )
 
-    from z3d.world.generate import SPLIT_CODES, WorldConfig, generate_dataset
+    from z3d.utils.io import check_writable_parent
+    from z3d.world.generate import SPLIT_CODES, WorldConfig, generate_dataset, scene_name
     from z3d.world.monastery import monastery_path
     from z3d.world.renderer import RenderConfig
     from z3d.world.trajectories import TrajectoryConfig
@@ -79,6 +83,18 @@ def generate(
         trajectory=replace(TrajectoryConfig(), fov_deg=fov),
         render=replace(RenderConfig(), ldi_layers=ldi_layers),
     )
+    # Adding a split or more scenes to a root is fine; clobbering scenes that exist is not.
+    check_writable_parent(out)
+    existing = [
+        name for i in range(start_index, start_index + scenes)
+        if (out / split / (name := scene_name(config, i))).exists()
+    ]  # fmt: skip
+    if existing and not overwrite:
+        shown = ", ".join(existing[:3]) + (", ..." if len(existing) > 3 else "")
+        raise ValueError(
+            f"--out: {out / split} already holds {len(existing)} of these scenes ({shown}); pass --overwrite "
+            "to replace them, or --start-index to add new ones"
+        )
     if split == "ood" and monastery_path() is None:
         console.print(
             "[yellow]notice:[/] pybullet_data not installed: the ood split has no monastery scenes (pip install pybullet)"
@@ -126,3 +142,6 @@ def contact_sheet_cmd(
         raise typer.BadParameter(f"--root: no scenes under {root}")
     path = contact_sheet([read_scene(d) for d in dirs], out, views_per_scene=views_per_scene)
     typer.echo(f"wrote {path}")
+
+
+wrap_commands(app)  # bad input: one line naming the file and field, exit 2 (z3d.cli.errors)

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from z3d.data.overlap import OverlapConfig, scene_overlap, subsample_views
-from z3d.data.scene import parse_sequence_key, read_scene, update_scene
+from z3d.data.scene import OVERLAP_FILE, parse_sequence_key, read_scene, update_scene
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -180,13 +180,17 @@ def mine_scene(
     """
     ocfg = overlap_config or OverlapConfig()
     mcfg = mining_config or MiningConfig()
-    scene = read_scene(scene_dir, mmap=True, load_ldi=False)
+    # The stored overlap is read only when it is to be reused: --recompute (or another config)
+    # never touches it, and a declared but deleted overlap.npy is simply rebuilt.
+    scene = read_scene(scene_dir, mmap=True, load_ldi=False, load_overlap=False)
     view_idx = subsample_views(scene.num_views, ocfg.max_views)
     stored = scene.meta.get("overlap", {})
     same_cfg = stored.get("config") == asdict(ocfg)
-    overlap = scene.overlap
+    overlap = None
+    if not recompute_overlap and same_cfg and (Path(scene_dir) / OVERLAP_FILE).is_file():
+        overlap = read_scene(scene_dir, mmap=True, load_ldi=False).overlap
     new_overlap = None
-    if overlap is None or recompute_overlap or not same_cfg:
+    if overlap is None:
         overlap, view_idx = scene_overlap(
             scene.depth, scene.K, scene.cam_from_world, config=ocfg, device=device
         )

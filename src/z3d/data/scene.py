@@ -472,8 +472,12 @@ def _file_labels(scene_dir: Path) -> dict[str, str]:
     return where
 
 
-def open_scene_arrays(header: SceneHeader, *, mmap: bool = True, load_ldi: bool = True) -> SceneArrays:
+def open_scene_arrays(
+    header: SceneHeader, *, mmap: bool = True, load_ldi: bool = True, load_overlap: bool = True
+) -> SceneArrays:
     """Open the arrays a validated header declares, checking their shapes and dtypes.
+
+    ``load_overlap=False`` leaves ``overlap.npy`` unread (``overlap`` None), e.g. to rebuild it.
 
     Values are not scanned (use :func:`read_scene` for the full check); datasets use this on
     their hot path and validate each sample instead.
@@ -493,26 +497,29 @@ def open_scene_arrays(header: SceneHeader, *, mmap: bool = True, load_ldi: bool 
     if "instance" in header.arrays:
         instance = _load_npy(d / ARRAY_FILES["instance"], mmap=mmap)
         _check_array(instance, where=where["instance"], field="instance", shape=(N, H, W), dtype=np.int32)
-    if "overlap" in header.arrays:
+    if "overlap" in header.arrays and load_overlap:
         overlap = _load_npy(d / OVERLAP_FILE, mmap=False)  # small; checked in full
         _check_overlap(overlap, N, where=where["overlap"])
     return SceneArrays(images=images, depth=depth, ldi=ldi, instance=instance, overlap=overlap)
 
 
-def read_scene(scene_dir: Path, *, mmap: bool = True, load_ldi: bool = True) -> Scene:
+def read_scene(
+    scene_dir: Path, *, mmap: bool = True, load_ldi: bool = True, load_overlap: bool = True
+) -> Scene:
     """Read one scene directory and validate everything, naming the file and field on error.
 
     Args:
         scene_dir: a directory written by :func:`write_scene`.
         mmap: memory-map the arrays (read-only) instead of loading them.
         load_ldi: load ``ldi.npy`` when present (``ldi`` stays None otherwise).
+        load_overlap: load ``overlap.npy`` when declared (``overlap`` stays None otherwise).
 
     Raises:
         FileNotFoundError: a declared file is missing.
         ValueError: a field is malformed; the message starts with the file path.
     """
     header = read_scene_header(scene_dir)
-    arrays = open_scene_arrays(header, mmap=mmap, load_ldi=load_ldi)
+    arrays = open_scene_arrays(header, mmap=mmap, load_ldi=load_ldi, load_overlap=load_overlap)
     scene = Scene(
         name=header.name,
         split=header.split,  # type: ignore[arg-type]

@@ -171,16 +171,17 @@ def sample_seed(seed: int, sid: str) -> int:
 def _plan(root: str | Path, config: EvalConfig) -> list[tuple[str, SceneDataset, list[int]]]:
     """``(bucket, dataset, selected indices)`` per bucket some scene of the split has mined.
 
-    A bucket no scene has is skipped with a warning; the scene headers are read once here
-    (and once more by each bucket's dataset).
+    A bucket no scene has is skipped with a warning. Every scene is validated in full here,
+    when it is opened (values too: a non-finite depth is an error naming the file, the scene
+    and the view), before any sample is scored; each bucket's dataset reads the headers again.
     """
-    from z3d.data.scene import list_scenes, read_scene_header
+    from z3d.data.scene import list_scenes, read_scene
 
     k, m = _PROTOCOLS[config.protocol]
     scene_dirs = list_scenes(Path(root), config.split)
     if not scene_dirs:
         raise ValueError(f"{Path(root) / config.split}: no scenes")
-    mined = [read_scene_header(d).sequences or {} for d in scene_dirs]
+    mined = [read_scene(d, mmap=True, load_ldi=False).sequences or {} for d in scene_dirs]
     plan = []
     for bucket in config.buckets:
         key = f"{config.protocol}:{bucket}"

@@ -12,8 +12,8 @@ files, ``RUN_OUTPUTS``, and nothing else).
 Checkpoints hold no pickle that could run code: accelerate writes the model (safetensors),
 the optimiser and the RNG states (read back with ``weights_only=True``); the loop itself
 writes the EMA (``ema.safetensors``) and the LR schedule (``scheduler.json``) instead of
-registering them with accelerate, whose custom-object loader unpickles with
-``weights_only=False``. A ``custom_checkpoint_*.pkl`` in a checkpoint is never unpickled
+registering them with accelerate, whose custom-object loader unpickles them in full
+(code included). A ``custom_checkpoint_*.pkl`` in a checkpoint is never unpickled
 with code execution: an older checkpoint's are read with ``weights_only=True`` (plain
 tensors and numbers only), anything else in them is refused.
 """
@@ -146,7 +146,6 @@ def _loader(
 
 
 RUN_OUTPUTS = ("checkpoints", "history.jsonl", "logs", "model", "run_config.json")
-_TRAINED_OUTPUTS = ("checkpoints", "history.jsonl", "logs", "model")  # run_config.json comes first
 EMA_NAME = "ema.safetensors"
 SCHEDULER_NAME = "scheduler.json"
 _LEGACY_CUSTOM = ("custom_checkpoint_0.pkl", "custom_checkpoint_1.pkl")  # (scheduler, EMA)
@@ -314,7 +313,9 @@ def train(
 
     out_dir = Path(out_dir)
     is_rank0 = int(os.environ.get("RANK", "0")) == 0
-    if is_rank0 and not resume and (held := [n for n in _TRAINED_OUTPUTS if (out_dir / n).exists()]):
+    held = [n for n in ("history.jsonl", "model") if (out_dir / n).exists()]
+    held += ["checkpoints"] if list_checkpoints(out_dir) else []
+    if is_rank0 and not resume and held:
         raise ValueError(
             f"--out: {out_dir} holds another run's {', '.join(held)}; pass --resume to continue it "
             "or --overwrite to start over"
