@@ -7,6 +7,7 @@ Whatever the mutation, a reader either succeeds or raises the project's own erro
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import shutil
@@ -24,8 +25,14 @@ PROJECT_ERRORS = (ValueError, FileNotFoundError)
 FUZZ = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 json_values = st.recursive(
-    st.none() | st.booleans() | st.integers(-(10**6), 10**6) | st.floats(allow_nan=True) | st.text(max_size=5),
-    lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=6), children, max_size=4),
+    st.none()
+    | st.booleans()
+    | st.integers(-(10**6), 10**6)
+    | st.floats(allow_nan=True)
+    | st.text(max_size=5),
+    lambda children: (
+        st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=6), children, max_size=4)
+    ),
     max_leaves=10,
 )
 
@@ -38,7 +45,13 @@ def _pose(offset: float = 0.0) -> list[list[float]]:
 
 Z3D_DOC = {
     "targets": [
-        {"name": "t0", "cam_from_world": _pose(), "K": [[40, 0, 27.5], [0, 40, 27.5], [0, 0, 1]], "width": 56, "height": 56}
+        {
+            "name": "t0",
+            "cam_from_world": _pose(),
+            "K": [[40, 0, 27.5], [0, 40, 27.5], [0, 0, 1]],
+            "width": 56,
+            "height": 56,
+        }
     ],
     "sources": [{"image": "a.png", "cam_from_world": _pose(0.5)}],
     "metric_scale": 2.0,
@@ -95,10 +108,8 @@ def _read(text: str, name: str = "targets.json") -> None:
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / name
         path.write_text(text)
-        try:
+        with contextlib.suppress(PROJECT_ERRORS):
             read_targets(path, image_names=["a.png"])
-        except PROJECT_ERRORS:
-            pass
 
 
 @FUZZ
@@ -121,9 +132,7 @@ def test_targets_that_are_not_json(text):
 
 COLMAP_CAMERAS = "# Camera list\n1 PINHOLE 56 56 40 40 28 28\n2 SIMPLE_RADIAL 56 56 40 28 28 0.01\n"
 COLMAP_IMAGES = (
-    "# Image list\n"
-    "1 1 0 0 0 0 0 2 1 a.png\n\n"
-    "2 0.9950042 0.0998334 0 0 0.5 0 2 2 t0.png\n1.0 2.0 -1\n"
+    "# Image list\n1 1 0 0 0 0 0 2 1 a.png\n\n2 0.9950042 0.0998334 0 0 0.5 0 2 2 t0.png\n1.0 2.0 -1\n"
 )
 
 
@@ -155,10 +164,8 @@ def test_colmap_targets(cameras, images):
     with tempfile.TemporaryDirectory() as d:
         (Path(d) / "cameras.txt").write_text(cameras)
         (Path(d) / "images.txt").write_text(images)
-        try:
+        with contextlib.suppress(PROJECT_ERRORS):
             read_targets(Path(d), image_names=["a.png"])
-        except PROJECT_ERRORS:
-            pass
 
 
 # -- read_scene on mutated scene files -----------------------------------------------------------
@@ -169,7 +176,9 @@ def scene_dir(tmp_path_factory) -> Path:
     from z3d.data.scene import write_scene
 
     root = tmp_path_factory.mktemp("fuzz_scene")
-    path = Path(write_scene(box_room_scene("room", num_views=4, height=16, width=16, split="test", seed=0), root))
+    path = Path(
+        write_scene(box_room_scene("room", num_views=4, height=16, width=16, split="test", seed=0), root)
+    )
     mine_scene(path)
     return path
 
@@ -181,10 +190,8 @@ def _read_scene_copy(scene_dir: Path, mutate) -> None:
         copy_dir = Path(d) / scene_dir.name
         shutil.copytree(scene_dir, copy_dir)
         mutate(copy_dir)
-        try:
+        with contextlib.suppress(PROJECT_ERRORS):
             read_scene(copy_dir, mmap=False)
-        except PROJECT_ERRORS:
-            pass
 
 
 @FUZZ

@@ -72,9 +72,17 @@ def test_1_eval_rerun_of_another_run_is_refused(eval_bundle, eval_world, tmp_pat
     first = invoke(*_eval_args(eval_bundle, eval_world, out))
     assert first.exit_code == 0, first.output
     identity = json.loads((out / "run.json").read_text())
-    assert {"checkpoint", "methods", "protocol", "num_steps", "samples", "seed", "gt", "data_root", "split"} <= set(
-        identity
-    )
+    assert {
+        "checkpoint",
+        "methods",
+        "protocol",
+        "num_steps",
+        "samples",
+        "seed",
+        "gt",
+        "data_root",
+        "split",
+    } <= set(identity)
     before = snapshot(out)
     for flag, value, field in (
         ("--num-steps", "3", "num_steps"),
@@ -173,7 +181,9 @@ def test_2_overwrite_clears_only_the_runs_files_and_the_loop_guards_too(tmp_path
     (out / "checkpoints" / "step_00000001").mkdir(parents=True)
     (out / "notes.txt").write_text("mine")
     with pytest.raises(ValueError, match="holds another run's checkpoints"):
-        train(RegressionTask(), TrainConfig(steps=1, batch_size=2, mixed_precision="no"), out_dir=out, cpu=True)
+        train(
+            RegressionTask(), TrainConfig(steps=1, batch_size=2, mixed_precision="no"), out_dir=out, cpu=True
+        )
     with pytest.raises(ValueError, match="give one"):
         claim_run_dir(out, resume=True, overwrite=True)
     claim_run_dir(out, resume=False, overwrite=True)
@@ -288,7 +298,10 @@ def test_5_predict_accepts_a_bundle_a_member_and_the_toy_name(eval_bundle, tmp_p
     toy = resolve_bundle("toy")
     assert resolve_checkpoint("toy") == (toy.models["z3d_2to4"], toy.backbone_dir)
     assert resolve_checkpoint(str(eval_bundle)) == (eval_bundle / "z3d_2to4", eval_bundle / "backbone")
-    assert resolve_checkpoint(str(eval_bundle / "z3d_1to1")) == (eval_bundle / "z3d_1to1", eval_bundle / "backbone")
+    assert resolve_checkpoint(str(eval_bundle / "z3d_1to1")) == (
+        eval_bundle / "z3d_1to1",
+        eval_bundle / "backbone",
+    )
     images, targets = _predict_inputs(tmp_path, num_targets=2)
     result = invoke("predict", "--images", *images, "--targets", targets, "--checkpoint", eval_bundle,
                     "--out", tmp_path / "p", "--steps", "1", "--precision", "no", "--fov-tolerance", "inf")  # fmt: skip
@@ -350,8 +363,12 @@ def _poses(n: int, offset: float = 0.0) -> torch.Tensor:
     from z3d.data.overlap import look_at
 
     return torch.from_numpy(
-        np.stack([look_at(np.array([np.cos(0.3 * i + offset), np.sin(0.3 * i + offset), 0.2]) * 2, np.zeros(3))
-                  for i in range(n)])  # fmt: skip
+        np.stack(
+            [
+                look_at(np.array([np.cos(0.3 * i + offset), np.sin(0.3 * i + offset), 0.2]) * 2, np.zeros(3))
+                for i in range(n)
+            ]
+        )  # fmt: skip
     )
 
 
@@ -375,7 +392,9 @@ def test_7_a_targets_depth_depends_only_on_its_chunk(tiny_pipe, pipe_images):
     kw = dict(num_steps=2, seed=3, targets_K=_K(6))
     poses = _poses(6)
     calls = []
-    full = tiny_pipe(pipe_images, targets_cam_from_world=poses, progress=lambda d, t: calls.append((d, t)), **kw)
+    full = tiny_pipe(
+        pipe_images, targets_cam_from_world=poses, progress=lambda d, t: calls.append((d, t)), **kw
+    )
     assert calls == [(4, 6), (6, 6)]
     moved = poses.clone()
     moved[4:] = _poses(2, offset=1.0)  # change only the second chunk
@@ -389,7 +408,9 @@ def test_7_a_targets_depth_depends_only_on_its_chunk(tiny_pipe, pipe_images):
 def test_7_far_translation_and_non_finite_output_name_the_target(tiny_pipe, pipe_images, monkeypatch):
     poses = _poses(2)
     poses[1, :3, 3] = 1e20
-    with pytest.raises(ValueError, match=r"targets_cam_from_world\[1\] \('far'\): translation is .* median depth"):
+    with pytest.raises(
+        ValueError, match=r"targets_cam_from_world\[1\] \('far'\): translation is .* median depth"
+    ):
         tiny_pipe(pipe_images, targets_cam_from_world=poses, targets_K=_K(2), num_steps=1,
                   target_names=["near", "far"])  # fmt: skip
     decode = type(tiny_pipe.model).decode
@@ -422,7 +443,9 @@ def test_8_pose12_refuses_another_field_of_view(tiny_pipe, pipe_images):
         K = K_same.clone()
         K[:, 0, 0] *= factor
         K[:, 1, 1] *= factor
-        with pytest.raises(ValueError, match=r"targets_K\[0\]: field of view .* \(pose12\) ignores target intrinsics"):
+        with pytest.raises(
+            ValueError, match=r"targets_K\[0\]: field of view .* \(pose12\) ignores target intrinsics"
+        ):
             call(tiny_pipe, pipe_images, targets_cam_from_world=_poses(1), targets_K=K, num_steps=1)
 
 

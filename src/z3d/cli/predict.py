@@ -59,7 +59,9 @@ def resolve_checkpoint(checkpoint: str) -> tuple[Path, Path]:
     if (path / BUNDLE_NAME).is_file() or (not path.exists() and checkpoint in NAMED_BUNDLES):
         sources = method_sources(checkpoint, protocol="2to4")
         if sources.z3d is None:
-            raise FileNotFoundError(f"{path / BUNDLE_NAME}: field 'models' has no Z3D model (z3d_2to4, z3d_1to1)")
+            raise FileNotFoundError(
+                f"{path / BUNDLE_NAME}: field 'models' has no Z3D model (z3d_2to4, z3d_1to1)"
+            )
         return sources.z3d, sources.backbone
     return resolve_pipeline(resolve_model_dir(path) if path.exists() else checkpoint)
 
@@ -104,7 +106,9 @@ def predict(
         ..., "--targets", help="targets.json, nerfstudio transforms.json or COLMAP text"
     ),
     checkpoint: str = typer.Option(
-        "toy", "--checkpoint", help="a Z3D pipeline or run directory, a model bundle, a bundle member or 'toy'"
+        "toy",
+        "--checkpoint",
+        help="a Z3D pipeline or run directory, a model bundle, a bundle member or 'toy'",
     ),
     out: Path = typer.Option(..., "--out", help="output directory (written atomically)"),
     num_samples: int = typer.Option(1, "--num-samples", min=1, help="samples; > 1 also writes uncertainty"),
@@ -117,7 +121,9 @@ def predict(
     device: str | None = typer.Option(None, "--device", help="torch device (default: cuda if present)"),
     precision: str = typer.Option("auto", "--precision", help="auto | no | bf16"),
     fov_tolerance: float = typer.Option(
-        0.05, "--fov-tolerance", help="pose12 models: largest relative FoV difference target vs sources (inf: off)"
+        0.05,
+        "--fov-tolerance",
+        help="pose12 models: largest relative FoV difference target vs sources (inf: off)",
     ),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing --out"),
 ) -> None:

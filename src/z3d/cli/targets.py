@@ -6,7 +6,6 @@ text; see :mod:`z3d.cli.predict`) return a :class:`TargetSet` or raise ``ValueEr
 prediction's files. Kept apart from the command so that ``z3d --help`` imports no numpy/torch.
 """
 
-
 from __future__ import annotations
 
 import json
