@@ -322,7 +322,11 @@ class Z3DPipeline:
         """Targets denoised jointly: the trained ``num_targets`` (metadata), else ``DEFAULT_TARGET_GROUP``."""
         data = ((self.metadata.get("training") or {}).get("config") or {}).get("data") or {}
         value = data.get("num_targets") if isinstance(data, dict) else None
-        return value if isinstance(value, int) and not isinstance(value, bool) and value >= 1 else DEFAULT_TARGET_GROUP
+        return (
+            value
+            if isinstance(value, int) and not isinstance(value, bool) and value >= 1
+            else DEFAULT_TARGET_GROUP
+        )
 
     # -- persistence ---------------------------------------------------------------------------
     @classmethod
@@ -597,7 +601,9 @@ class Z3DPipeline:
         group, depth_chunks, conf_chunks = self.target_group_size, [], []
         for start in range(0, S_tgt, group):
             stop = min(start + group, S_tgt)
-            noise = torch.randn(stop - start, num_samples, P, C, generator=gen).transpose(0, 1)  # [N, s, P, C]
+            noise = torch.randn(stop - start, num_samples, P, C, generator=gen).transpose(
+                0, 1
+            )  # [N, s, P, C]
             with self._autocast():
                 x0 = sample_tokens(
                     model.denoiser,

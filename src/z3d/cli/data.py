@@ -85,7 +85,11 @@ def mine(
             progress.update(task, description=f"mining {scene_dir.parent.name}/{scene_dir.name}")
             try:  # one bad scene is reported; the others are still mined
                 counts = mine_scene(
-                    scene_dir, overlap_config=ocfg, mining_config=mcfg, recompute_overlap=recompute, device=device
+                    scene_dir,
+                    overlap_config=ocfg,
+                    mining_config=mcfg,
+                    recompute_overlap=recompute,
+                    device=device,
                 )
             except (ValueError, KeyError, OSError) as err:
                 failed.append(format_error(err))
@@ -98,7 +102,9 @@ def mine(
     if failed:
         for line in failed:
             typer.echo(f"error: {line}", err=True)
-        typer.echo(f"error: {len(failed)} of {len(scene_dirs)} scenes failed; the others were mined", err=True)
+        typer.echo(
+            f"error: {len(failed)} of {len(scene_dirs)} scenes failed; the others were mined", err=True
+        )
         raise typer.Exit(2)
 
 

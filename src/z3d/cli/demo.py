@@ -11,7 +11,9 @@ from z3d.cli.errors import one_line_errors
 
 @one_line_errors
 def demo(
-    out: Path = typer.Option(Path("z3d_demo"), "--out", help="output directory (a rerun of the same run resumes)"),
+    out: Path = typer.Option(
+        Path("z3d_demo"), "--out", help="output directory (a rerun of the same run resumes)"
+    ),
     bundle: str = typer.Option("toy", "--bundle", help="model bundle directory or shipped name"),
     scenes: Path | None = typer.Option(
         None, "--scenes", help="mined dataset root (default: the bundled scenes)"

@@ -147,7 +147,13 @@ def backbone(
             BACKBONE_PRESETS[preset](), options=options, overrides=overrides
         )
         result = run_task(
-            BackboneTask(task_cfg), train_cfg, tree, out=out, resume=resume, threads=threads, overwrite=overwrite
+            BackboneTask(task_cfg),
+            train_cfg,
+            tree,
+            out=out,
+            resume=resume,
+            threads=threads,
+            overwrite=overwrite,
         )
     except (ValueError, FileNotFoundError) as err:
         typer.echo(f"z3d train backbone: {err}", err=True)

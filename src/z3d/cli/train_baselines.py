@@ -34,7 +34,9 @@ _DATA = typer.Option(..., "--data", help="dataset root holding <split>/<scene>/"
 _OUT = typer.Option(..., "--out", help="run directory: checkpoints, logs, history, model/")
 _STEPS = typer.Option(None, "--steps", min=1, help="optimiser steps (default: the preset's)")
 _RESUME = typer.Option(False, "--resume", help="continue from the latest checkpoint in --out")
-_OVERWRITE = typer.Option(False, "--overwrite", help="start over in a non-empty --out (its run's files removed)")
+_OVERWRITE = typer.Option(
+    False, "--overwrite", help="start over in a non-empty --out (its run's files removed)"
+)
 _OVERRIDES = typer.Option(None, "--set", help=_SET_HELP)
 _CPU = typer.Option(False, "--cpu", help="train on the CPU even when a GPU is present")
 _THREADS = typer.Option(None, "--threads", min=1, help="torch CPU threads (1 on a busy machine)")

@@ -101,7 +101,16 @@ SAMPLES_NAME = "samples.jsonl"
 PREDICTIONS_DIR = "predictions"
 RUN_NAME = "run.json"
 # What a run writes into its directory (removed by ``overwrite=True``; nothing else is touched).
-RUN_OUTPUTS = (SAMPLES_NAME, PREDICTIONS_DIR, RUN_NAME, "summary.json", "table.md", "table.tex", "figures", "exports")
+RUN_OUTPUTS = (
+    SAMPLES_NAME,
+    PREDICTIONS_DIR,
+    RUN_NAME,
+    "summary.json",
+    "table.md",
+    "table.tex",
+    "figures",
+    "exports",
+)
 _PROTOCOLS = {"1to1": (1, 1), "2to4": (2, 4)}
 DEFAULT_QUERY_POINTS = 20_000  # point-cloud NN queries per direction (PointCloudConfig.max_query_points)
 
@@ -420,7 +429,9 @@ def run_identity(
 
 
 def _differences(saved: dict[str, Any], identity: dict[str, Any]) -> list[str]:
-    return sorted(k for k in set(saved) | set(identity) if saved.get(k, "<absent>") != identity.get(k, "<absent>"))
+    return sorted(
+        k for k in set(saved) | set(identity) if saved.get(k, "<absent>") != identity.get(k, "<absent>")
+    )
 
 
 def _short(value: Any) -> str:

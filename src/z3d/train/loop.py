@@ -205,7 +205,11 @@ def _save_extra_state(directory: Path, scheduler, ema: EMA) -> None:
     from z3d.utils.io import file_mode
 
     meta = {"decay": repr(float(ema.decay)), "num_updates": str(int(ema.num_updates))}
-    save_file({k: v.detach().cpu().contiguous() for k, v in ema.shadow.items()}, str(directory / EMA_NAME), metadata=meta)
+    save_file(
+        {k: v.detach().cpu().contiguous() for k, v in ema.shadow.items()},
+        str(directory / EMA_NAME),
+        metadata=meta,
+    )
     (directory / EMA_NAME).chmod(file_mode())
     (directory / SCHEDULER_NAME).write_text(json.dumps(scheduler.state_dict()) + "\n")
 
@@ -228,7 +232,9 @@ def _load_extra_state(directory: Path, scheduler, ema: EMA) -> None:
         return
     legacy = [directory / name for name in _LEGACY_CUSTOM]
     if not all(p.is_file() for p in legacy):
-        raise FileNotFoundError(f"{directory}: missing {EMA_NAME} / {SCHEDULER_NAME} (not a complete checkpoint)")
+        raise FileNotFoundError(
+            f"{directory}: missing {EMA_NAME} / {SCHEDULER_NAME} (not a complete checkpoint)"
+        )
     import pickle
 
     states = []

@@ -168,4 +168,6 @@ def check_writable_parent(path: str | os.PathLike, *, field: str = "--out") -> N
         trial.mkdir()
         trial.rmdir()
     except OSError as err:
-        raise PermissionError(f"{field}: {probe} is not writable ({err.strerror}; cannot write {path})") from None
+        raise PermissionError(
+            f"{field}: {probe} is not writable ({err.strerror}; cannot write {path})"
+        ) from None
