@@ -532,6 +532,11 @@ class Z3DPipeline:
         )  # fmt: skip
         src_images, orig_size = self._load_images(images)
         num_src = src_images.shape[0]
+        if num_src > self.model.config.dit.max_views:
+            raise ValueError(
+                f"images: {num_src} source views; the model takes at most {self.model.config.dit.max_views} "
+                "(DiTConfig.max_views)"
+            )
         if src_pose is not None and src_pose.shape[0] != num_src:
             raise ValueError(f"source_cam_from_world: {src_pose.shape[0]} poses for {num_src} source images")
         sizes = _expand_sizes(targets_image_size, orig_size, tgt_pose.shape[0])

@@ -157,6 +157,8 @@ def test_train_end_to_end_then_predict(toy, trained, tmp_path):
         "8",
         "--precision",
         "no",
+        "--fov-tolerance",  # a backbone trained for a few steps estimates no usable field of view
+        "inf",
     ]
     result = CliRunner().invoke(_cli(("predict", predict), ("noop", lambda: None)), ["predict", *args])
     assert result.exit_code == 0, result.output
