@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import json
+import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -22,7 +23,13 @@ from hypothesis import strategies as st
 from z3d.cli.targets import read_targets
 
 PROJECT_ERRORS = (ValueError, FileNotFoundError)
-FUZZ = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+# Derandomised, so CI runs the same examples every time; Z3D_FUZZ_EXAMPLES=400 searches deeper.
+FUZZ = settings(
+    max_examples=int(os.environ.get("Z3D_FUZZ_EXAMPLES", "60")),
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
+)
 
 json_values = st.recursive(
     st.none()

@@ -416,6 +416,8 @@ def read_scene_header(scene_dir: Path) -> SceneHeader:
     if not isinstance(meta, dict):
         raise _fail(js, f"meta: expected an object, got {type(meta).__name__}")
     mesh_path = doc.get("mesh_path")
+    if mesh_path is not None and not isinstance(mesh_path, str):
+        raise _fail(js, f"mesh_path: expected a file name, got {mesh_path!r}")
     if mesh_path is not None and not (scene_dir / mesh_path).is_file():
         raise _fail(js, f"mesh_path: file {mesh_path!r} not found in the scene directory")
     num_layers = doc.get("num_layers")
@@ -445,7 +447,7 @@ def _load_npy(path: Path, *, mmap: bool) -> np.ndarray:
         raise FileNotFoundError(f"{path}: missing")
     try:
         return np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
-    except (ValueError, OSError) as err:
+    except Exception as err:  # numpy raises many types for a damaged header (it parses it as Python)
         raise ValueError(f"{path}: not a readable .npy array ({err})") from None
 
 

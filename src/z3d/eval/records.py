@@ -93,7 +93,7 @@ def load_record(path: str | Path) -> PredictionRecord:
         raise FileNotFoundError(f"{path}: no such prediction record")
     try:
         data = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as err:
+    except Exception as err:  # numpy raises many types for a damaged header (it parses it as Python)
         raise ValueError(f"{path}: not a readable .npz prediction record ({err})") from err
     with data:
         keys = set(data.files)

@@ -456,7 +456,7 @@ def read_npy(path: Path, *, ndim: int) -> np.ndarray:
     require_file(path)
     try:
         arr = np.load(path, allow_pickle=False)
-    except (ValueError, OSError) as err:
+    except Exception as err:  # numpy raises many types for a damaged header (it parses it as Python)
         raise ValueError(f"{path}: not a readable .npy array ({err})") from None
     if arr.ndim != ndim or not np.issubdtype(arr.dtype, np.number):
         raise ValueError(f"{path}: expected a numeric array of rank {ndim}, got {arr.shape} {arr.dtype}")
