@@ -117,6 +117,7 @@ def convert(
     max_scenes: int | None = typer.Option(None, "--max-scenes", help="convert at most this many scenes"),
     max_views: int | None = typer.Option(None, "--max-views", help="keep at most this many views per scene"),
     resolution: str | None = typer.Option(None, "--resolution", help="output size 'H,W' (default: native)"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace scenes that already exist"),
 ) -> None:
     """Convert a raw dataset into the common scene format (then run ``z3d data mine``)."""
     try:
@@ -133,6 +134,7 @@ def convert(
         except ValueError:
             raise typer.BadParameter(f"--resolution: expected 'H,W', got {resolution!r}") from None
     kwargs = {key: value for key, value in kwargs.items() if value is not None}
+    kwargs["overwrite"] = overwrite
     try:
         written = adapters.convert_dataset(name, src, out, **kwargs)
     except ImportError as err:  # an optional reader (h5py, OpenEXR) is missing

@@ -106,3 +106,25 @@ def test_broken_cam_file_names_file(converted, tmp_path) -> None:
     (root / "scan24" / "depths" / "00000002.npy").unlink()
     with pytest.raises(FileNotFoundError, match="00000002.npy"):
         convert_dataset("dtu", root, tmp_path / "out")
+
+
+def test_existing_scenes_are_never_replaced_unasked(converted, tmp_path) -> None:
+    """Issue #13 case 3: `z3d data convert` into a root holding the scene refuses (--overwrite)."""
+    import hashlib
+
+    from typer.testing import CliRunner
+
+    from z3d.cli.main import app
+
+    root, (scene_dir,) = converted
+    out = scene_dir.parent.parent
+    before = {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(out.rglob("*")) if p.is_file()}
+    result = CliRunner().invoke(
+        app, ["data", "convert", "dtu", "--src", str(root), "--out", str(out), "--split", "ood"]
+    )
+    assert result.exit_code == 2 and "--out" in result.stderr and scene_dir.name in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    after = {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(out.rglob("*")) if p.is_file()}
+    assert after == before
+    (again,) = convert_dataset("dtu", root, out, split="ood", overwrite=True)
+    assert again == scene_dir

@@ -61,6 +61,7 @@ def convert_dataset(
     max_scenes: int | None = None,
     max_views: int | None = None,
     resolution: tuple[int, int] | None = None,
+    overwrite: bool = False,
 ) -> list[Path]:
     """Convert the raw scenes of one dataset split and write them under ``out/<split>/``.
 
@@ -75,6 +76,8 @@ def convert_dataset(
         max_scenes: Convert at most this many scenes (the first ones in sorted order).
         max_views: Keep at most this many views per scene, evenly spaced.
         resolution: Output ``(H, W)``; ``None`` keeps the native size.
+        overwrite: replace scenes that already exist under ``out/<split>/`` (default: refuse
+            before converting anything; new scenes beside existing ones are fine).
 
     Returns:
         The written scene directories, in order.
@@ -97,6 +100,14 @@ def convert_dataset(
     scene_ids = adapter.list_scenes(src, split=raw_split)
     if not scene_ids:
         raise FileNotFoundError(f"{src}: no {adapter.info.dataset} scenes for split {split!r} found")
+    planned = scene_ids if max_scenes is None else scene_ids[:max_scenes]
+    existing = [n for n in (adapter.scene_name(s) for s in planned) if (Path(out) / split / n).exists()]
+    if existing and not overwrite:
+        shown = ", ".join(existing[:3]) + (", ..." if len(existing) > 3 else "")
+        raise ValueError(
+            f"--out: {Path(out) / split} already holds {len(existing)} of these scenes ({shown}); "
+            "pass --overwrite to replace them"
+        )
     written: list[Path] = []
     for scene_id in scene_ids:
         if max_scenes is not None and len(written) >= max_scenes:
@@ -108,5 +119,9 @@ def convert_dataset(
         except SkipScene as err:
             warnings.warn(f"{adapter.info.dataset}: skipping scene {scene_id!r}: {err}", stacklevel=2)
             continue
+        if (Path(out) / split / scene.name).exists() and not overwrite:
+            raise ValueError(
+                f"--out: {Path(out) / split / scene.name} already exists (pass --overwrite to replace it)"
+            )
         written.append(write_scene(scene, Path(out)))
     return written
