@@ -258,5 +258,7 @@ def test_cli_probe_ldi_smoke(backbone: VGGT, tmp_path: Path) -> None:
     for row in rows:
         assert 0.0 <= row["abs_rel"] < 10.0 and 0.0 <= row["delta1"] <= 1.0 and row["num_views"] > 0
     assert load_ldi_head(out / "train" / "model").config.num_layers == L
-    bad = CliRunner().invoke(app, [*args, "--eval-split", "ood"])
+    again = CliRunner().invoke(app, args)  # a finished probe is never replaced unasked
+    assert again.exit_code == 2 and "--overwrite" in again.output
+    bad = CliRunner().invoke(app, [*args, "--eval-split", "ood", "--overwrite"])
     assert bad.exit_code == 1 and "ood" in bad.output

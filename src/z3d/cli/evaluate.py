@@ -97,7 +97,7 @@ def run(
 
     from z3d.eval.loading import build_methods, checkpoint_identity, method_sources
     from z3d.eval.metrics.pointcloud import PointCloudConfig, spann3r_config
-    from z3d.eval.runner import DEFAULT_QUERY_POINTS, EvalConfig, evaluate
+    from z3d.eval.runner import DEFAULT_QUERY_POINTS, EvalConfig, claim_run_dir, evaluate, run_identity
     from z3d.eval.tables import format_markdown, summarize
 
     if threads:
@@ -118,6 +118,9 @@ def run(
             "num_steps": num_steps,
             "samples": samples,
         }
+        # Refuse another run's --out before any model is loaded (evaluate claims it for real).
+        claim_run_dir(out, run_identity(config, methods=names, root=data, extra=identity),
+                      overwrite=overwrite, check_only=True)  # fmt: skip
         built, backbone = build_methods(sources, names=names, num_steps=num_steps, num_samples=samples)
     except (ValueError, FileNotFoundError, KeyError) as err:
         raise typer.BadParameter(str(err)) from None

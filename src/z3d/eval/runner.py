@@ -55,7 +55,7 @@ import torch
 from z3d.data.dataset import SceneDataset
 from z3d.data.overlap import seen_by_views
 from z3d.data.sample import Z3DSample
-from z3d.eval.methods import EvalMethod, MethodOutput, joint_3dfm_depth
+from z3d.eval.methods import ORACLE, EvalMethod, MethodOutput, joint_3dfm_depth
 from z3d.eval.metrics.alignment import AlignmentConfig, align_with_config
 from z3d.eval.metrics.depth import depth_metrics
 from z3d.eval.metrics.gradients import compare_depth_gradients
@@ -413,6 +413,8 @@ def run_identity(
     """
     from z3d.utils.config import config_to_dict
 
+    if config.gt == "3dfm":  # the oracle is the pseudo-GT itself: never run (see evaluate)
+        methods = [m for m in methods if m != ORACLE]
     identity: dict[str, Any] = {
         "methods": list(methods),
         "protocol": config.protocol,
@@ -439,8 +441,13 @@ def _short(value: Any) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
-def claim_run_dir(out: str | Path, identity: dict[str, Any], *, overwrite: bool = False) -> None:
+def claim_run_dir(
+    out: str | Path, identity: dict[str, Any], *, overwrite: bool = False, check_only: bool = False
+) -> None:
     """Make ``out`` hold the run ``identity``: resume the same run, refuse another one.
+
+    ``check_only`` raises what a claim would raise and changes nothing (a command's early
+    check, before any model is loaded).
 
     Raises:
         ValueError: ``out`` holds another run (naming the differing fields), or results
@@ -453,6 +460,8 @@ def claim_run_dir(out: str | Path, identity: dict[str, Any], *, overwrite: bool 
 
     out = Path(out)
     path = out / RUN_NAME
+    if overwrite and check_only:
+        return
     if overwrite:
         for name in RUN_OUTPUTS:
             target = out / name
@@ -476,7 +485,8 @@ def claim_run_dir(out: str | Path, identity: dict[str, Any], *, overwrite: bool 
             f"{out}: holds {', '.join(leftovers)} but no {RUN_NAME}, so what run they belong to is unknown; "
             "pass --overwrite to start over, or another --out"
         )
-    write_json_atomic(path, identity)
+    if not check_only:
+        write_json_atomic(path, identity)
 
 
 def evaluate(
