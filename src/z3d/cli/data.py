@@ -6,6 +6,8 @@ from pathlib import Path
 
 import typer
 
+from z3d.cli.errors import wrap_commands
+
 app = typer.Typer(
     help="Scenes in the common format: convert raw datasets, compute overlap and mine view sequences.",
     no_args_is_help=True,
@@ -73,19 +75,37 @@ def mine(
     if not scene_dirs:
         typer.echo(f"no scenes under {root}", err=True)
         raise typer.Exit(1)
+    from z3d.cli.errors import format_error
+
     totals: dict[str, int] = {}
+    failed: list[str] = []
     with Progress() as progress:
         task = progress.add_task("mining", total=len(scene_dirs))
         for scene_dir in scene_dirs:
             progress.update(task, description=f"mining {scene_dir.parent.name}/{scene_dir.name}")
-            counts = mine_scene(
-                scene_dir, overlap_config=ocfg, mining_config=mcfg, recompute_overlap=recompute, device=device
-            )
+            try:  # one bad scene is reported; the others are still mined
+                counts = mine_scene(
+                    scene_dir,
+                    overlap_config=ocfg,
+                    mining_config=mcfg,
+                    recompute_overlap=recompute,
+                    device=device,
+                )
+            except (ValueError, KeyError, OSError) as err:
+                failed.append(format_error(err))
+                counts = {}
             for key, count in counts.items():
                 totals[key] = totals.get(key, 0) + count
             progress.advance(task)
     summary = ", ".join(f"{key}: {count}" for key, count in sorted(totals.items()))
-    typer.echo(f"mined {len(scene_dirs)} scenes ({summary})")
+    typer.echo(f"mined {len(scene_dirs) - len(failed)} scenes ({summary})")
+    if failed:
+        for line in failed:
+            typer.echo(f"error: {line}", err=True)
+        typer.echo(
+            f"error: {len(failed)} of {len(scene_dirs)} scenes failed; the others were mined", err=True
+        )
+        raise typer.Exit(2)
 
 
 @app.command("convert")
@@ -97,6 +117,7 @@ def convert(
     max_scenes: int | None = typer.Option(None, "--max-scenes", help="convert at most this many scenes"),
     max_views: int | None = typer.Option(None, "--max-views", help="keep at most this many views per scene"),
     resolution: str | None = typer.Option(None, "--resolution", help="output size 'H,W' (default: native)"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace scenes that already exist"),
 ) -> None:
     """Convert a raw dataset into the common scene format (then run ``z3d data mine``)."""
     try:
@@ -113,6 +134,7 @@ def convert(
         except ValueError:
             raise typer.BadParameter(f"--resolution: expected 'H,W', got {resolution!r}") from None
     kwargs = {key: value for key, value in kwargs.items() if value is not None}
+    kwargs["overwrite"] = overwrite
     try:
         written = adapters.convert_dataset(name, src, out, **kwargs)
     except ImportError as err:  # an optional reader (h5py, OpenEXR) is missing
@@ -124,3 +146,6 @@ def convert(
         raise typer.Exit(2) from None
     count = len(written) if isinstance(written, list) else "the"
     typer.echo(f"converted {count} {name} scenes into {out}; next: z3d data mine --root {out}")
+
+
+wrap_commands(app)  # bad input: one line naming the file and field, exit 2 (z3d.cli.errors)

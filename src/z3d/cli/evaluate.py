@@ -11,6 +11,7 @@ from pathlib import Path
 import typer
 
 from z3d.cli import eval_backbone
+from z3d.cli.errors import wrap_commands
 
 app = typer.Typer(
     name="eval",
@@ -78,6 +79,9 @@ def run(
     ),
     units: str = typer.Option("m", "--units", help="m | mm: the dataset's units (spann3r's ICP threshold)"),
     threads: int | None = typer.Option(None, "--threads", min=1, help="torch CPU threads"),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="start over in an --out that holds another run (else a rerun resumes it)"
+    ),
 ) -> None:
     """Run the evaluation when no subcommand is given."""
     if ctx.invoked_subcommand is not None:
@@ -91,9 +95,9 @@ def run(
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn, TimeRemainingColumn
 
-    from z3d.eval.loading import build_methods, method_sources
+    from z3d.eval.loading import build_methods, checkpoint_identity, method_sources
     from z3d.eval.metrics.pointcloud import PointCloudConfig, spann3r_config
-    from z3d.eval.runner import DEFAULT_QUERY_POINTS, EvalConfig, evaluate
+    from z3d.eval.runner import DEFAULT_QUERY_POINTS, EvalConfig, claim_run_dir, evaluate, run_identity
     from z3d.eval.tables import format_markdown, summarize
 
     if threads:
@@ -109,6 +113,14 @@ def run(
         )  # fmt: skip
         sources = method_sources(checkpoint, protocol=protocol, dd=dd, lvsm=lvsm)
         names = _available_methods(sources, methods)
+        identity = {
+            "checkpoint": checkpoint_identity(sources, names),
+            "num_steps": num_steps,
+            "samples": samples,
+        }
+        # Refuse another run's --out before any model is loaded (evaluate claims it for real).
+        claim_run_dir(out, run_identity(config, methods=names, root=data, extra=identity),
+                      overwrite=overwrite, check_only=True)  # fmt: skip
         built, backbone = build_methods(sources, names=names, num_steps=num_steps, num_samples=samples)
     except (ValueError, FileNotFoundError, KeyError) as err:
         raise typer.BadParameter(str(err)) from None
@@ -119,7 +131,7 @@ def run(
         task = bar.add_task(f"eval {split} {protocol}", total=None)
         try:
             rows = evaluate(
-                built, data, out, config=config, backbone=backbone,
+                built, data, out, config=config, backbone=backbone, identity=identity, overwrite=overwrite,
                 progress=lambda done, total: bar.update(task, completed=done, total=total),
             )  # fmt: skip
         except (ValueError, FileNotFoundError) as err:
@@ -216,3 +228,6 @@ def compare(
     typer.echo(format_comparisons(results))
     if json_out is not None:
         write_json_atomic(json_out, [{"label": label, **c.to_dict()} for label, c in results])
+
+
+wrap_commands(app)  # bad input: one line naming the file and field, exit 2 (z3d.cli.errors)

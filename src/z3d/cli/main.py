@@ -25,6 +25,7 @@ from z3d.cli import (
     train_z3d,
     world,
 )
+from z3d.cli.errors import set_debug, wrap_commands
 
 app = typer.Typer(
     name="z3d",
@@ -32,6 +33,18 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
 )
+
+
+
+@app.callback()
+def _root(
+    debug: bool = typer.Option(
+        False, "--debug", help="show the full traceback of an error (also: Z3D_DEBUG=1)"
+    ),
+) -> None:
+    """Zero-Shot Novel Depth Synthesis: depth at cameras nobody photographed."""
+    set_debug(debug)
+
 
 app.command("bundle")(bundle.bundle)
 app.command("demo")(demo.demo)
@@ -52,6 +65,7 @@ app.add_typer(data.app, name="data")
 app.add_typer(evaluate.app, name="eval")
 app.add_typer(probe.app, name="probe")
 app.add_typer(analyze.app, name="analyze")
+wrap_commands(app)  # every command: a bad input is one line naming the file and field, exit 2
 
 
 if __name__ == "__main__":

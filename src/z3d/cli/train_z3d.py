@@ -20,12 +20,15 @@ from __future__ import annotations
 import copy
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import typer
 
-from z3d.train.z3d_task import Z3D_PRESETS, Z3DTrainConfig
+from z3d.cli.errors import one_line_errors
 from z3d.utils.io import read_json_object
+
+if TYPE_CHECKING:  # torch comes with the task module: imported inside the commands (fast --help)
+    from z3d.train.z3d_task import Z3DTrainConfig
 
 
 # -- configuration ----------------------------------------------------------------------------
@@ -57,6 +60,8 @@ def _merge(base: dict[str, Any], update: dict[str, Any], where: str) -> dict[str
 
 def preset_config(name: str, *, stage: int = 1, backbone_dir: Path | None = None) -> Z3DTrainConfig:
     """A preset, its DiT sized to the backbone in ``backbone_dir`` when given."""
+    from z3d.train.z3d_task import Z3D_PRESETS
+
     if name not in Z3D_PRESETS:
         raise ValueError(f"--config: unknown preset {name!r}; known: {sorted(Z3D_PRESETS)} (or a JSON file)")
     if stage not in Z3D_PRESETS[name]:
@@ -72,6 +77,7 @@ def load_train_config(
     spec: str, *, stage: int | None = None, backbone_dir: Path | None = None
 ) -> Z3DTrainConfig:
     """Resolve ``--config`` (preset name or JSON file) into a config (see the module docstring)."""
+    from z3d.train.z3d_task import Z3D_PRESETS, Z3DTrainConfig
     from z3d.utils.config import config_from_dict, config_to_dict
 
     path = Path(spec)
@@ -98,6 +104,7 @@ def load_train_config(
 def apply_overrides(config: Z3DTrainConfig, overrides: list[str]) -> Z3DTrainConfig:
     """Apply ``key.sub=value`` overrides to the config's fields; unknown keys are errors."""
     from z3d.cli.train import apply_overrides as apply_to_tree
+    from z3d.train.z3d_task import Z3DTrainConfig
     from z3d.utils.config import config_from_dict, config_to_dict
 
     return config_from_dict(Z3DTrainConfig, apply_to_tree(config_to_dict(config), overrides), where="--set")
@@ -130,6 +137,7 @@ def build_run_config(
 
 
 # -- commands ---------------------------------------------------------------------------------
+@one_line_errors
 def z3d_command(
     config: str = typer.Option(..., "--config", help="preset (toy, vggt1b) or a JSON config file"),
     out: Path = typer.Option(..., "--out", help="run directory: checkpoints, logs, history, model/"),
@@ -139,12 +147,14 @@ def z3d_command(
     backbone: Path | None = typer.Option(None, "--backbone", help="z3d directory of the frozen 3DFM"),
     features: Path | None = typer.Option(None, "--features", help="feature cache from `z3d features`"),
     resume: bool = typer.Option(False, "--resume", help="continue from the latest checkpoint in --out"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="start over in a non-empty --out"),
     overrides: list[str] | None = typer.Option(None, "--set", help="dotted override key=value (repeatable)"),
     cpu: bool = typer.Option(False, "--cpu", help="train on the CPU even when a GPU is present"),
     threads: int | None = typer.Option(None, "--threads", min=1, help="torch CPU threads"),
     print_config: bool = typer.Option(False, "--print-config", help="print the resolved config and exit"),
 ) -> None:
     """Train Z3D (stage 1: 1 -> 1; stage 2: 2 -> 4 from stage-1 weights) with accelerate."""
+    from z3d.train.loop import claim_run_dir
     from z3d.train.z3d_task import run_z3d_training
     from z3d.utils.config import config_to_dict
     from z3d.utils.runtime import RuntimeConfig, setup_runtime
@@ -164,6 +174,10 @@ def z3d_command(
     if print_config:
         typer.echo(json.dumps(config_to_dict(run_config), indent=2))
         return
+    try:
+        claim_run_dir(out, resume=resume, overwrite=overwrite)
+    except ValueError as err:
+        raise typer.BadParameter(str(err)) from None
     if run_config.stage == 2 and not run_config.init and not resume:
         typer.echo("warning: stage 2 without --init (the paper found 2->4 from scratch unstable)", err=True)
     setup_runtime(RuntimeConfig(seed=run_config.train.seed, num_threads=threads))
@@ -187,6 +201,7 @@ def _parse_resolution(text: str | None) -> tuple[int, int] | None:
     return parts[0], parts[1]
 
 
+@one_line_errors
 def features_command(
     backbone: Path = typer.Option(..., "--backbone", help="z3d directory of the frozen 3DFM"),
     data: Path = typer.Option(..., "--data", help="dataset root holding <split>/<scene>/"),
@@ -215,10 +230,13 @@ def features_command(
     from z3d.backbones.checkpoint import load_backbone, read_backbone_config
     from z3d.data.dataset import SceneDataset
     from z3d.data.scene import parse_sequence_key
-    from z3d.train.features import write_feature_cache
+    from z3d.train.features import PLAN_NAME, write_feature_cache
     from z3d.utils.config import config_to_dict
+    from z3d.utils.io import check_output_dir
 
     try:
+        if not (out / PLAN_NAME).is_file():  # a cache of another plan is refused by write_feature_cache
+            check_output_dir(out, overwrite=overwrite)
         num_sources, num_targets, _ = parse_sequence_key(setting)
         arch, backbone_config = read_backbone_config(backbone)
         dataset = SceneDataset(

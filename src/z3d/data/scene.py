@@ -416,6 +416,8 @@ def read_scene_header(scene_dir: Path) -> SceneHeader:
     if not isinstance(meta, dict):
         raise _fail(js, f"meta: expected an object, got {type(meta).__name__}")
     mesh_path = doc.get("mesh_path")
+    if mesh_path is not None and not isinstance(mesh_path, str):
+        raise _fail(js, f"mesh_path: expected a file name, got {mesh_path!r}")
     if mesh_path is not None and not (scene_dir / mesh_path).is_file():
         raise _fail(js, f"mesh_path: file {mesh_path!r} not found in the scene directory")
     num_layers = doc.get("num_layers")
@@ -445,7 +447,7 @@ def _load_npy(path: Path, *, mmap: bool) -> np.ndarray:
         raise FileNotFoundError(f"{path}: missing")
     try:
         return np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
-    except (ValueError, OSError) as err:
+    except Exception as err:  # numpy raises many types for a damaged header (it parses it as Python)
         raise ValueError(f"{path}: not a readable .npy array ({err})") from None
 
 
@@ -472,8 +474,12 @@ def _file_labels(scene_dir: Path) -> dict[str, str]:
     return where
 
 
-def open_scene_arrays(header: SceneHeader, *, mmap: bool = True, load_ldi: bool = True) -> SceneArrays:
+def open_scene_arrays(
+    header: SceneHeader, *, mmap: bool = True, load_ldi: bool = True, load_overlap: bool = True
+) -> SceneArrays:
     """Open the arrays a validated header declares, checking their shapes and dtypes.
+
+    ``load_overlap=False`` leaves ``overlap.npy`` unread (``overlap`` None), e.g. to rebuild it.
 
     Values are not scanned (use :func:`read_scene` for the full check); datasets use this on
     their hot path and validate each sample instead.
@@ -493,26 +499,29 @@ def open_scene_arrays(header: SceneHeader, *, mmap: bool = True, load_ldi: bool 
     if "instance" in header.arrays:
         instance = _load_npy(d / ARRAY_FILES["instance"], mmap=mmap)
         _check_array(instance, where=where["instance"], field="instance", shape=(N, H, W), dtype=np.int32)
-    if "overlap" in header.arrays:
+    if "overlap" in header.arrays and load_overlap:
         overlap = _load_npy(d / OVERLAP_FILE, mmap=False)  # small; checked in full
         _check_overlap(overlap, N, where=where["overlap"])
     return SceneArrays(images=images, depth=depth, ldi=ldi, instance=instance, overlap=overlap)
 
 
-def read_scene(scene_dir: Path, *, mmap: bool = True, load_ldi: bool = True) -> Scene:
+def read_scene(
+    scene_dir: Path, *, mmap: bool = True, load_ldi: bool = True, load_overlap: bool = True
+) -> Scene:
     """Read one scene directory and validate everything, naming the file and field on error.
 
     Args:
         scene_dir: a directory written by :func:`write_scene`.
         mmap: memory-map the arrays (read-only) instead of loading them.
         load_ldi: load ``ldi.npy`` when present (``ldi`` stays None otherwise).
+        load_overlap: load ``overlap.npy`` when declared (``overlap`` stays None otherwise).
 
     Raises:
         FileNotFoundError: a declared file is missing.
         ValueError: a field is malformed; the message starts with the file path.
     """
     header = read_scene_header(scene_dir)
-    arrays = open_scene_arrays(header, mmap=mmap, load_ldi=load_ldi)
+    arrays = open_scene_arrays(header, mmap=mmap, load_ldi=load_ldi, load_overlap=load_overlap)
     scene = Scene(
         name=header.name,
         split=header.split,  # type: ignore[arg-type]
