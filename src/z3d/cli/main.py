@@ -23,6 +23,7 @@ from z3d.cli import (
     train,
     train_baselines,
     train_z3d,
+    view,
     world,
 )
 
@@ -40,6 +41,7 @@ app.command("convert")(convert.convert)
 app.command("predict")(predict.predict)
 app.command("features")(train_z3d.features_command)
 app.command("figures")(figures.figures)
+app.command("view")(view.view)
 
 # `z3d train backbone | z3d | dd | lvsm`: one group, one loop.
 train.app.command("z3d")(train_z3d.z3d_command)

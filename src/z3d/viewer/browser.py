@@ -1,0 +1,128 @@
+"""Headless Chromium for the viewer's browser test, its screenshot and the latency benchmark.
+
+Software WebGL (SwiftShader) renders viser's canvas on machines with no GPU or display; the
+flags are those of the project's browser-testing notes. Nothing is downloaded: selenium is
+pointed at the system's ``chromedriver``. selenium is imported only when a browser is opened.
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "CHROMEDRIVER",
+    "CHROMIUM",
+    "chromium_available",
+    "close_notifications",
+    "element_pixels",
+    "find_panel_image",
+    "open_chromium",
+    "page_pixels",
+    "wait_for",
+]
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMEDRIVER = "/usr/bin/chromedriver"
+_FLAGS = (
+    "--headless=new",
+    "--no-sandbox",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--ignore-gpu-blocklist",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+)
+
+
+def chromium_available() -> bool:
+    """Both the browser and its driver are installed."""
+    return Path(CHROMIUM).is_file() and Path(CHROMEDRIVER).is_file()
+
+
+def open_chromium(url: str, *, width: int = 1280, height: int = 800):
+    """A headless Chromium (selenium WebDriver) showing ``url``, with a fresh profile.
+
+    The profile directory is removed when the driver quits (``driver.quit()``).
+    """
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    profile = tempfile.mkdtemp(prefix="z3d-chromium-")
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for flag in (*_FLAGS, f"--window-size={width},{height}", f"--user-data-dir={profile}"):
+        options.add_argument(flag)
+    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
+    quit_driver = driver.quit
+
+    def quit_and_clean() -> None:
+        try:
+            quit_driver()
+        finally:
+            shutil.rmtree(profile, ignore_errors=True)
+
+    driver.quit = quit_and_clean  # type: ignore[method-assign]
+    driver.get(url)
+    return driver
+
+
+def wait_for(predicate, *, timeout: float, interval: float = 0.25, what: str = "condition"):
+    """Poll ``predicate()`` until it returns a value (not None / False / an empty list); raises
+    TimeoutError naming ``what``."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value is not None and value is not False and not (isinstance(value, (list, tuple)) and not value):
+            return value
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{what}: not reached within {timeout:.0f} s")
+        time.sleep(interval)
+
+
+def find_panel_image(driver, label: str):
+    """The ``<img>`` of the GUI image whose label is ``label`` (None when not on the page)."""
+    from selenium.webdriver.common.by import By
+
+    for elem in driver.find_elements(By.XPATH, f"//*[normalize-space(text())='{label}']"):
+        imgs = elem.find_elements(By.XPATH, "following::img[1]")
+        if imgs and imgs[0].size["width"] > 16:
+            return imgs[0]
+    return None
+
+
+def _png_pixels(png: bytes) -> np.ndarray:
+    import io
+
+    from PIL import Image
+
+    with Image.open(io.BytesIO(png)) as image:
+        return np.asarray(image.convert("RGB"))
+
+
+def page_pixels(driver) -> np.ndarray:
+    """A screenshot of the window. Shapes: -> [H, W, 3] uint8."""
+    return _png_pixels(driver.get_screenshot_as_png())
+
+
+def element_pixels(element) -> np.ndarray:
+    """A screenshot of one element. Shapes: -> [h, w, 3] uint8."""
+    return _png_pixels(element.screenshot_as_png)
+
+
+def close_notifications(driver) -> None:
+    """Close viser's toasts (e.g. "Software WebGL rendering detected") so they hide nothing."""
+    from selenium.webdriver.common.by import By
+
+    for button in driver.find_elements(By.CSS_SELECTOR, ".mantine-Notification-closeButton"):
+        try:
+            button.click()
+        except Exception:  # a toast that closed itself meanwhile
+            pass
