@@ -151,6 +151,21 @@ def test_view_in_browser_moves_camera_and_predicts(tmp_path):
         # Exactly that camera: the saved depth equals Z3DPipeline called directly at that pose.
         saved = client.save()
         _check_against_pipeline(Path(saved["prediction"]), Path(saved["camera"]), state, shown, pose)
+
+        # Bad cameras: a message in the viewer, and it keeps serving.
+        away = pose.copy()
+        away[2, 3] -= 50.0  # the camera 50 units forward along its axis: the whole scene behind it
+        assert any("sees none" in w for w in client.wait_shown(client.move(away), timeout=90)["warnings"])
+        sheared = pose.copy()
+        sheared[0, 1] += 0.5  # not a rotation
+        bad_id = client.move(sheared)
+        browser.wait_for(
+            lambda: client.state()["error"] if client.state()["running"] is None else None,
+            timeout=30, what="the error of a non-rigid camera",
+        )  # fmt: skip
+        state = client.state()
+        assert state["latest_request"] == bad_id and "cam_from_world" in state["error"], state
+        assert client.wait_shown(client.snap(0), timeout=90)["gt_camera"] == "view 001"
     finally:
         if driver is not None:
             driver.quit()

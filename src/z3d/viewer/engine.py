@@ -133,9 +133,9 @@ def camera_warnings(
     seen = z[front][inside]
     if seen.size < max(10, 0.002 * len(points)):
         return ("the virtual camera sees none of the sources' points: it looks away from the scene or is behind it",)
-    near = float(np.percentile(seen, 5))
-    if near < 0.05 * scale:
-        return (f"the virtual camera is inside or against geometry (5% of what it sees is nearer than {near:.3g})",)
+    near = float(np.median(seen))
+    if near < 0.1 * scale:  # half of what it sees is within a tenth of the sources' typical depth
+        return (f"the virtual camera is inside or against geometry (half of what it sees is nearer than {near:.3g})",)
     return ()
 
 
