@@ -166,6 +166,11 @@ def test_view_in_browser_moves_camera_and_predicts(tmp_path):
         state = client.state()
         assert state["latest_request"] == bad_id and "cam_from_world" in state["error"], state
         assert client.wait_shown(client.snap(0), timeout=90)["gt_camera"] == "view 001"
+
+        # The method switch: the baselines at the same camera.
+        for method in ("Reprojection", "DD"):
+            shown = client.wait_shown(client.configure(method=method), timeout=90)
+            assert shown["method"] == method and shown["gt_camera"] == "view 001"
     finally:
         if driver is not None:
             driver.quit()

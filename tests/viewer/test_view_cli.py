@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from z3d.cli.main import app
@@ -48,6 +49,8 @@ def _free_port() -> int:
 
 
 def test_checkpoint_that_does_not_load_is_reported_and_served(tmp_path):
+    if os.environ.get("CI", "").lower() != "true":
+        pytest.importorskip("viser", reason="the viewer needs viser (pip install z3d[viewer])")
     from z3d.viewer.control import wait_until_up
 
     broken = tmp_path / "broken_model"
@@ -71,3 +74,34 @@ def test_checkpoint_that_does_not_load_is_reported_and_served(tmp_path):
         out, _ = process.communicate(timeout=30)
     assert process.returncode == 0, out
     assert f"--model {broken}: could not load" in out
+
+
+def test_image_inputs_read_with_predicts_parsers(tmp_path):
+    """`--images` + `--targets` become viewer inputs; a target of another size has its K rescaled."""
+    import json
+
+    import numpy as np
+    from PIL import Image
+
+    from z3d.cli.view import _image_inputs
+
+    for name in ("a.png", "b.png"):
+        Image.fromarray(np.zeros((20, 40, 3), np.uint8)).save(tmp_path / name)
+    K = [[40.0, 0, 39.5], [0, 40.0, 19.5], [0, 0, 1]]  # on an 80x40 target: the sources are half size
+    doc = {
+        "targets": [{"name": "t", "cam_from_world": np.eye(4).tolist(), "K": K, "width": 80, "height": 40}]
+    }
+    (tmp_path / "targets.json").write_text(json.dumps(doc))
+    inputs = _image_inputs([tmp_path / "a.png", tmp_path / "b.png"], tmp_path / "targets.json")
+    assert inputs.num_sources == 2 and inputs.source_cam_from_world is None and inputs.image_size == (40, 20)
+    np.testing.assert_allclose(inputs.cameras[0].K, [[20.0, 0, 19.5], [0, 20.0, 9.5], [0, 0, 1]])
+    doc["targets"][0]["width"] = 60
+    (tmp_path / "targets.json").write_text(json.dumps(doc))
+    result = _run(
+        "--images",
+        str(tmp_path / "a.png"),
+        str(tmp_path / "b.png"),
+        "--targets",
+        str(tmp_path / "targets.json"),
+    )
+    assert result.exit_code == 2 and "aspectratiodiffers" in _flat(result.output)

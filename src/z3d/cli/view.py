@@ -53,7 +53,9 @@ def _image_inputs(images: list[Path], targets: Path):
     target_set = read_targets(targets, image_names=[p.name for p in images])
     W, H = pils[0].size
     cameras = []
-    for name, pose, K, (w, h) in zip(target_set.names, target_set.cam_from_world, target_set.K, target_set.sizes):
+    for name, pose, K, (w, h) in zip(
+        target_set.names, target_set.cam_from_world, target_set.K, target_set.sizes
+    ):
         if abs(w / h - W / H) > 1e-3:
             raise ValueError(
                 f"{targets}: target {name!r} is {w}x{h}; its aspect ratio differs from the source images' {W}x{H}"
@@ -78,7 +80,10 @@ def _saver(png_scale: float):
     def save(directory: Path, pred, name: str) -> None:
         W, H = pred.record.image_size[1], pred.record.image_size[0]
         targets = TargetSet(
-            names=(name,), cam_from_world=pred.request.cam_from_world[None], K=pred.request.K[None], sizes=((W, H),)
+            names=(name,),
+            cam_from_world=pred.request.cam_from_world[None],
+            K=pred.request.K[None],
+            sizes=((W, H),),
         )
         write_outputs(directory, pred.record, targets, png_scale=png_scale)
 
@@ -86,29 +91,47 @@ def _saver(png_scale: float):
 
 
 def view(
-    scene: Path | None = typer.Argument(None, help="a z3d scene directory (default: a bundled demo room)"),
+    paths: list[Path] | None = typer.Argument(
+        None,
+        help="a z3d scene directory (default: a bundled demo room); with --images: further source images",
+    ),
     images: list[Path] | None = typer.Option(None, "--images", help="source images, as for `z3d predict`"),
-    targets: Path | None = typer.Option(None, "--targets", help="targets.json / transforms.json / COLMAP (with --images)"),
+    targets: Path | None = typer.Option(
+        None, "--targets", help="targets.json / transforms.json / COLMAP (with --images)"
+    ),
     model: str = typer.Option("toy", "--model", help="a Z3D pipeline directory, a model bundle, or 'toy'"),
     port: int = typer.Option(0, "--port", min=0, max=65535, help="port on 127.0.0.1 (default: a free one)"),
-    samples: int = typer.Option(4, "--samples", min=1, help="Z3D samples; their per-pixel std is the uncertainty"),
-    steps: int | None = typer.Option(None, "--steps", min=1, help="Euler steps to start with (default: DEFAULT_NUM_STEPS, 10)"),
+    samples: int = typer.Option(
+        4, "--samples", min=1, help="Z3D samples; their per-pixel std is the uncertainty"
+    ),
+    steps: int | None = typer.Option(
+        None, "--steps", min=1, help="Euler steps to start with (default: DEFAULT_NUM_STEPS, 10)"
+    ),
     seed: int = typer.Option(0, "--seed", help="noise seed (one camera, one prediction)"),
     sources: str | None = typer.Option(None, "--sources", help="source view indices of a scene, e.g. 0,6"),
     out: Path = typer.Option(Path("z3d_view"), "--out", help="where the save buttons write (new files only)"),
     png_scale: float = typer.Option(1000.0, "--png-scale", help="saved 16-bit PNG = round(depth * this)"),
     device: str = typer.Option("cpu", "--device", help="torch device"),
-    threads: int | None = typer.Option(
-        1, "--threads", min=1, help="torch CPU threads (1: the toy models are dispatch-bound)"
-    ),
+    threads: int | None = typer.Option(None, "--threads", min=1, help="torch CPU threads (default: torch's)"),
     control_port: int | None = typer.Option(
-        None, "--control-port", min=0, max=65535, help="also serve the scripting endpoint here (0: a free port)"
+        None,
+        "--control-port",
+        min=0,
+        max=65535,
+        help="also serve the scripting endpoint here (0: a free port)",
     ),
 ) -> None:
     """Explore a scene in the browser: drag a virtual camera, see the depth Z3D predicts for it."""
     try:
-        if images and scene is not None:
-            raise ValueError("SCENE and --images: give one of them")
+        paths = list(paths or [])
+        if images:
+            images, scene = [*images, *paths], None  # `--images a.png b.png`, as for `z3d predict`
+        elif len(paths) > 1:
+            raise ValueError(
+                f"SCENE: one scene directory, got {len(paths)} paths (source images go after --images)"
+            )
+        else:
+            scene = paths[0] if paths else None
         if bool(images) != (targets is not None):
             raise ValueError("--images and --targets: give both (the inputs of `z3d predict`) or neither")
         if not (png_scale > 0 and math.isfinite(png_scale)):
@@ -118,13 +141,17 @@ def view(
             try:
                 views = [int(v) for v in sources.split(",") if v.strip()]
             except ValueError:
-                raise ValueError(f"--sources: {sources!r} is not a comma-separated list of view indices") from None
+                raise ValueError(
+                    f"--sources: {sources!r} is not a comma-separated list of view indices"
+                ) from None
         from z3d.viewer.inputs import default_scene_dir, inputs_from_scene
 
         if images:
             inputs = _image_inputs(list(images), targets)  # type: ignore[arg-type]
         else:
-            inputs = inputs_from_scene(scene if scene is not None else default_scene_dir(), source_views=views)
+            inputs = inputs_from_scene(
+                scene if scene is not None else default_scene_dir(), source_views=views
+            )
     except (ValueError, FileNotFoundError) as err:
         raise typer.BadParameter(str(err)) from None
 

@@ -104,6 +104,7 @@ class ViewerApp:
         self._error: str | None = model_error
         self._has_source_points = False
         self._nodes: dict[str, Any] = {}  # scene nodes the checkboxes toggle
+        self._configuring = False
         self._K = np.asarray(inputs.cameras[0].K, dtype=np.float64)
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.url = f"http://{host}:{self.server.get_port()}/"
@@ -191,7 +192,7 @@ class ViewerApp:
             "Samples", min=1, max=max(_MAX_SAMPLES, num_samples), step=1, initial_value=num_samples
         )
         for handle in (self.method, self.steps, self.samples):
-            handle.on_update(lambda _event: self.submit(self._gizmo_cam_from_world()))
+            handle.on_update(self._on_setting)
         names = [c.name + (" (GT)" if c.has_gt else "") for c in inputs.cameras]
         self.camera_choice = gui.add_dropdown("Camera", names, initial_value=names[0])
         snap = gui.add_button("Snap to camera")
@@ -210,7 +211,9 @@ class ViewerApp:
             self.submit(pose, released_at=time.perf_counter())
 
         self.progress = gui.add_progress_bar(0.0, visible=False, animated=True)
-        self.status = gui.add_markdown(self._error_text(self.model_error) if self.model_error else "starting…")
+        self.status = gui.add_markdown(
+            self._error_text(self.model_error) if self.model_error else "starting…"
+        )
         self._build_panels()
         self.show_sources = gui.add_checkbox("Show source points", initial_value=True)
         self.show_pred = gui.add_checkbox("Show predicted points", initial_value=True)
@@ -275,6 +278,34 @@ class ViewerApp:
         self._place_gizmo(np.asarray(cam_from_world, dtype=np.float64), K)
         return self.submit(cam_from_world, K=K, released_at=released_at)
 
+    def configure(
+        self, *, method: str | None = None, steps: int | None = None, samples: int | None = None
+    ) -> int:
+        """Set the GUI's method / steps / samples (as a user would) and predict with them."""
+        if method is not None and method not in self.method.options:
+            raise ValueError(f"method: {method!r} is not one of {tuple(self.method.options)}")
+        for value, handle, top in (
+            (steps, self.steps, MAX_NUM_STEPS),
+            (samples, self.samples, self.samples.max),
+        ):
+            if value is not None and not 1 <= int(value) <= top:
+                raise ValueError(f"{handle.label.lower()}: {value} is not in [1, {top}]")
+        self._configuring = True  # viser runs update callbacks synchronously: one request, not three
+        try:
+            if method is not None:
+                self.method.value = method
+            if steps is not None:
+                self.steps.value = int(steps)
+            if samples is not None:
+                self.samples.value = int(samples)
+        finally:
+            self._configuring = False
+        return self.submit(self._gizmo_cam_from_world(), released_at=time.perf_counter())
+
+    def _on_setting(self, _event) -> None:
+        if not self._configuring:
+            self.submit(self._gizmo_cam_from_world(), released_at=time.perf_counter())
+
     def snap_to_camera(self, idx: int) -> int:
         cam = self.inputs.cameras[idx]
         return self.move_camera(cam.cam_from_world, K=cam.K)
@@ -296,8 +327,10 @@ class ViewerApp:
 
     def _gt_camera(self, request: ViewRequest) -> NamedCamera | None:
         for cam in self.inputs.cameras:
-            if cam.has_gt and np.allclose(cam.cam_from_world, request.cam_from_world, atol=1e-6) and np.allclose(
-                cam.K, request.K, atol=1e-6
+            if (
+                cam.has_gt
+                and np.allclose(cam.cam_from_world, request.cam_from_world, atol=1e-6)
+                and np.allclose(cam.K, request.K, atol=1e-6)
             ):
                 return cam
         return None
@@ -310,7 +343,7 @@ class ViewerApp:
         self.depth_panel.image = depth_img
         if pred.depth_std is not None:
             valid = np.isfinite(pred.depth) & (pred.depth > 0)
-            std_img, _ = map_panel(pred.depth_std, cmap="magma", vmin=0.0, units=units, valid=valid)
+            std_img, _ = map_panel(pred.depth_std, cmap="viridis", vmin=0.0, units=units, valid=valid)
             self.std_panel.image = std_img
             self.std_panel.visible = True
         else:
@@ -353,7 +386,9 @@ class ViewerApp:
                 "run_s": pred.run_s,
                 "latency_s": latency,
                 "panel_sha1": hashlib.sha1(depth_img.tobytes()).hexdigest(),
-                "depth_median": float(np.median(pred.depth[pred.depth > 0])) if (pred.depth > 0).any() else None,
+                "depth_median": float(np.median(pred.depth[pred.depth > 0]))
+                if (pred.depth > 0).any()
+                else None,
                 "gt_camera": None if gt is None else gt.name,
                 "warnings": list(pred.warnings),
             }
@@ -408,7 +443,13 @@ class ViewerApp:
         pose = self._gizmo_cam_from_world()
         doc: dict[str, Any] = {
             "targets": [
-                {"name": "virtual", "cam_from_world": pose.tolist(), "K": self._K.tolist(), "width": W, "height": H}
+                {
+                    "name": "virtual",
+                    "cam_from_world": pose.tolist(),
+                    "K": self._K.tolist(),
+                    "width": W,
+                    "height": H,
+                }
             ]
         }
         if inputs.source_cam_from_world is not None:

@@ -7,6 +7,7 @@ pointed at the system's ``chromedriver``. selenium is imported only when a brows
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 import tempfile
 import time
@@ -23,6 +24,7 @@ __all__ = [
     "find_panel_image",
     "open_chromium",
     "page_pixels",
+    "panel_source",
     "wait_for",
 ]
 
@@ -98,6 +100,21 @@ def find_panel_image(driver, label: str):
     return None
 
 
+def panel_source(driver, label: str) -> str | None:
+    """The ``src`` of the GUI image labelled ``label`` (cheap to poll: one script call)."""
+    return driver.execute_script(
+        """
+        const label = [...document.querySelectorAll('*')].find(
+            (e) => e.childElementCount === 0 && e.textContent.trim() === arguments[0]);
+        if (!label) return null;
+        const img = document.evaluate('following::img[1]', label, null,
+            XPathResult.FIRST_ORDERED_NODE_TYPE, null).singleNodeValue;
+        return img ? img.src : null;
+        """,
+        label,
+    )
+
+
 def _png_pixels(png: bytes) -> np.ndarray:
     import io
 
@@ -122,7 +139,5 @@ def close_notifications(driver) -> None:
     from selenium.webdriver.common.by import By
 
     for button in driver.find_elements(By.CSS_SELECTOR, ".mantine-Notification-closeButton"):
-        try:
+        with contextlib.suppress(Exception):  # a toast that closed itself meanwhile
             button.click()
-        except Exception:  # a toast that closed itself meanwhile
-            pass

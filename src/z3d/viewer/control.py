@@ -9,6 +9,7 @@ benchmark can move the virtual camera and read back exactly what was predicted a
   (OpenCV world -> camera; ``K`` in source-image pixels, default unchanged) and predict;
   answers ``{"request_id": n}``;
 - ``POST /snap`` ``{"index": i}``: snap to the i-th listed camera;
+- ``POST /settings`` ``{"method"?, "steps"?, "samples"?}``: set the GUI's controls and predict;
 - ``POST /save``: press both save buttons; answers ``{"prediction": dir, "camera": file}``.
 
 It binds 127.0.0.1 only and is off unless asked for.
@@ -89,10 +90,21 @@ class ControlServer:
                         if not 0 <= index < len(app.inputs.cameras):
                             raise ValueError(f"index: {index} is not in [0, {len(app.inputs.cameras)})")
                         self._reply(200, {"request_id": app.snap_to_camera(index)})
+                    elif self.path == "/settings":
+                        unknown = sorted(set(doc) - {"method", "steps", "samples"})
+                        if unknown:
+                            raise ValueError(
+                                f"body: unknown field(s) {unknown}; known: method, steps, samples"
+                            )
+                        self._reply(200, {"request_id": app.configure(**doc)})
                     elif self.path == "/save":
-                        self._reply(200, {"prediction": str(app.save_prediction()), "camera": str(app.save_camera())})
+                        self._reply(
+                            200, {"prediction": str(app.save_prediction()), "camera": str(app.save_camera())}
+                        )
                     else:
-                        self._reply(404, {"error": f"{self.path}: unknown (POST /camera, /snap, /save)"})
+                        self._reply(
+                            404, {"error": f"{self.path}: unknown (POST /camera, /snap, /settings, /save)"}
+                        )
                 except (ValueError, OSError, json.JSONDecodeError) as err:
                     self._reply(400, {"error": str(err)})
 
@@ -115,7 +127,9 @@ class ControlClient:
         import urllib.request
 
         data = None if payload is None else json.dumps(payload).encode()
-        request = urllib.request.Request(self.base + path, data=data, method="GET" if data is None else "POST")
+        request = urllib.request.Request(
+            self.base + path, data=data, method="GET" if data is None else "POST"
+        )
         try:
             with urllib.request.urlopen(request, timeout=timeout) as response:
                 return json.loads(response.read())
@@ -134,6 +148,9 @@ class ControlClient:
     def snap(self, index: int) -> int:
         return int(self._call("/snap", {"index": index})["request_id"])
 
+    def configure(self, **settings: object) -> int:
+        return int(self._call("/settings", dict(settings))["request_id"])
+
     def save(self) -> dict:
         return self._call("/save", {})
 
@@ -147,7 +164,11 @@ class ControlClient:
             shown = state.get("shown") or {}
             if shown.get("request_id") == request_id:
                 return shown
-            if state.get("error") and state.get("running") is None and state.get("latest_request") == request_id:
+            if (
+                state.get("error")
+                and state.get("running") is None
+                and state.get("latest_request") == request_id
+            ):
                 raise RuntimeError(f"request {request_id}: {state['error']}")
             time.sleep(0.05)
         raise TimeoutError(f"request {request_id}: not shown within {timeout:.0f} s")

@@ -108,7 +108,12 @@ class ViewerPrediction:
 
 
 def camera_warnings(
-    points: np.ndarray, cam_from_world: np.ndarray, K: np.ndarray, image_size: tuple[int, int], *, scale: float
+    points: np.ndarray,
+    cam_from_world: np.ndarray,
+    K: np.ndarray,
+    image_size: tuple[int, int],
+    *,
+    scale: float,
 ) -> tuple[str, ...]:
     """Why a camera may be a bad query: it sees no source point, or sits inside the geometry.
 
@@ -132,10 +137,14 @@ def camera_warnings(
     inside = (uv[:, 0] > -0.5) & (uv[:, 0] < W - 0.5) & (uv[:, 1] > -0.5) & (uv[:, 1] < H - 0.5)
     seen = z[front][inside]
     if seen.size < max(10, 0.002 * len(points)):
-        return ("the virtual camera sees none of the sources' points: it looks away from the scene or is behind it",)
+        return (
+            "the virtual camera sees none of the sources' points: it looks away from the scene or is behind it",
+        )
     near = float(np.median(seen))
     if near < 0.1 * scale:  # half of what it sees is within a tenth of the sources' typical depth
-        return (f"the virtual camera is inside or against geometry (half of what it sees is nearer than {near:.3g})",)
+        return (
+            f"the virtual camera is inside or against geometry (half of what it sees is nearer than {near:.3g})",
+        )
     return ()
 
 
@@ -180,7 +189,9 @@ class ViewerModels:
             mode=pre.mode, target_size=pre.target_size, patch_size=self.backbone.patch_size,
         )  # fmt: skip
 
-    def z3d_call(self, cam_from_world: np.ndarray, K: np.ndarray, *, num_steps: int, num_samples: int, seed: int):
+    def z3d_call(
+        self, cam_from_world: np.ndarray, K: np.ndarray, *, num_steps: int, num_samples: int, seed: int
+    ):
         """The pipeline at one camera, exactly as a user would call it (returns a ``Z3DPrediction``)."""
         inputs = self.inputs
         src_pose = inputs.source_cam_from_world
@@ -213,7 +224,10 @@ class ViewerModels:
 
         inputs, pre = self.inputs, self.pipeline.preprocess
         images = preprocess_images(
-            list(inputs.images), mode=pre.mode, target_size=pre.target_size, patch_size=self.backbone.patch_size
+            list(inputs.images),
+            mode=pre.mode,
+            target_size=pre.target_size,
+            patch_size=self.backbone.patch_size,
         )  # [S_src, 3, H, W]
         if inputs.source_K is not None:
             K = torch.stack([self.output_K(k)[0] for k in inputs.source_K]).float()  # [S_src, 3, 3]
@@ -253,7 +267,11 @@ class ViewerModels:
         pose = np.asarray(request.cam_from_world, dtype=np.float64)
         if request.method == Z3D:
             record = self.z3d_call(
-                pose, request.K, num_steps=request.num_steps, num_samples=request.num_samples, seed=request.seed
+                pose,
+                request.K,
+                num_steps=request.num_steps,
+                num_samples=request.num_samples,
+                seed=request.seed,
             )
             ctx = self.context(record)
         else:
@@ -286,7 +304,9 @@ class ViewerModels:
         )  # fmt: skip
         return out.depth.float()  # [1, H, W]
 
-    def _dd(self, ctx: SourceContext, pose: np.ndarray, K_out: torch.Tensor, request: ViewRequest) -> torch.Tensor:
+    def _dd(
+        self, ctx: SourceContext, pose: np.ndarray, K_out: torch.Tensor, request: ViewRequest
+    ) -> torch.Tensor:
         from z3d.data.sample import Views, Z3DSample
         from z3d.eval.methods import DepthDiffusionMethod
 
@@ -303,7 +323,9 @@ class ViewerModels:
             sources=views(ctx.images, ctx.K, ctx.cam_from_world),
             targets=views(torch.zeros(1, 3, H, W), K_out[None], torch.as_tensor(pose)[None]),
         )
-        method = DepthDiffusionMethod(self.dd_model, num_steps=request.num_steps, num_samples=request.num_samples)
+        method = DepthDiffusionMethod(
+            self.dd_model, num_steps=request.num_steps, num_samples=request.num_samples
+        )
         out = method.predict(sample, scale=ctx.scale, seed=request.seed)
         return out.samples if out.samples is not None else out.depth[None]  # [N, 1, H, W]
 
@@ -336,7 +358,8 @@ def _lift(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray) -> np.nd
     from z3d.geometry.projection import unproject_depth
 
     world = unproject_depth(
-        torch.from_numpy(depth).double(), torch.as_tensor(K).double(),
+        torch.from_numpy(depth).double(),
+        torch.as_tensor(K).double(),
         world_from_cam=invert_rigid(torch.as_tensor(cam_from_world).double()),
     ).numpy()  # [H, W, 3]
     valid = np.isfinite(depth) & (depth > 0)

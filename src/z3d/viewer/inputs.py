@@ -98,7 +98,9 @@ def default_scene_dir() -> Path:
     root = bundled_path("toy") / "scenes"
     scenes = list_scenes(root, "test") if root.is_dir() else []
     if not scenes:
-        raise FileNotFoundError(f"{root}: the bundled demo rooms are not installed here; pass a scene directory")
+        raise FileNotFoundError(
+            f"{root}: the bundled demo rooms are not installed here; pass a scene directory"
+        )
     return scenes[0]
 
 
