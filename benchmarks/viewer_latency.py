@@ -11,8 +11,9 @@ camera) and waits for each prediction to be shown. Per move it reports
 - ``model``: of that, the prediction alone (the method's call, lifting, camera checks);
 - ``client``: the same seen from this script: the POST sent -> ``/state`` reports it shown
   (adds the endpoint round trips and the polling interval, ≤ 20 ms);
-- ``browser`` (with a browser): POST sent -> Chromium's depth panel ``<img>`` has a new source
-  (the new PNG arrived over the websocket and was put on the page; polled every 10 ms).
+- ``browser`` (with a browser): released -> Chromium put the new depth PNG on the page (a
+  MutationObserver stamps the ``<img>``'s new ``src`` with the wall clock, compared with the
+  viewer's wall-clock release time: the whole path, websocket and browser included).
 
     PYTHONPATH=src python3 benchmarks/viewer_latency.py --samples 4 --steps 10 --moves 12
 
@@ -91,11 +92,12 @@ def main() -> None:
                     timeout=60,
                     what="depth panel",
                 )
+                browser.watch_panel(driver, "Predicted depth")
             start = np.asarray(first["cam_from_world"])
             server, run, seen, shown_in_browser = [], [], [], []
             client.wait_shown(client.move(_orbit(start, 0)), timeout=120)  # warm-up, not timed
             for k in range(1, args.moves + 1):
-                before = browser.panel_source(driver, "Predicted depth") if panel is not None else None
+                seen_updates = len(browser.panel_updates(driver)) if panel is not None else 0
                 sent = time.perf_counter()
                 request_id = client.move(_orbit(start, k))
                 shown = client.wait_shown(request_id, timeout=120)
@@ -103,11 +105,11 @@ def main() -> None:
                 server.append(shown["latency_s"])
                 run.append(shown["run_s"])
                 if panel is not None:
-                    browser.wait_for(
-                        lambda old=before: browser.panel_source(driver, "Predicted depth") != old,
-                        timeout=60, interval=0.01, what="panel update",
+                    updates = browser.wait_for(
+                        lambda n=seen_updates: browser.panel_updates(driver)[n:] or None,
+                        timeout=60, interval=0.05, what="panel update",
                     )  # fmt: skip
-                    shown_in_browser.append(time.perf_counter() - sent)
+                    shown_in_browser.append(updates[-1] - shown["released_epoch"])
         finally:
             if driver is not None:
                 driver.quit()

@@ -203,11 +203,11 @@ class ViewerApp:
         def _(event) -> None:
             if event.client is None:
                 return
+            # The browser's pose only: Z3D and DD are conditioned on the relative pose, and their
+            # targets share the sources' intrinsics in training, so the virtual camera keeps its K.
             cam = event.client.camera
-            W, H = inputs.image_size
-            K = K_from_vertical_fov(float(cam.fov), width=W, height=H)
             pose = cam_from_world_from_viser(np.asarray(cam.wxyz), np.asarray(cam.position))
-            self._place_gizmo(pose, K)
+            self._place_gizmo(pose, None)
             self.submit(pose, released_at=time.perf_counter())
 
         self.progress = gui.add_progress_bar(0.0, visible=False, animated=True)
@@ -357,7 +357,7 @@ class ViewerApp:
             ok = (gt.depth > 0) & np.isfinite(pred.depth) & (pred.depth > 0)
             if gt.depth.shape == pred.depth.shape and ok.any():
                 absrel = float(np.mean(np.abs(pred.depth[ok] - gt.depth[ok]) / gt.depth[ok]))
-                metrics = f" · AbsRel vs GT {absrel:.3f}"
+                metrics = f" · AbsRel vs GT {absrel:.3f} (unaligned)"
         else:
             self.gt_panel.visible = False
         node = self.server.scene.add_point_cloud(
@@ -385,6 +385,7 @@ class ViewerApp:
                 "seed": request.seed,
                 "run_s": pred.run_s,
                 "latency_s": latency,
+                "released_epoch": time.time() - latency,  # wall clock, to compare with a browser's
                 "panel_sha1": hashlib.sha1(depth_img.tobytes()).hexdigest(),
                 "depth_median": float(np.median(pred.depth[pred.depth > 0]))
                 if (pred.depth > 0).any()

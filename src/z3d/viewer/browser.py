@@ -25,6 +25,8 @@ __all__ = [
     "open_chromium",
     "page_pixels",
     "panel_source",
+    "panel_updates",
+    "watch_panel",
     "wait_for",
 ]
 
@@ -113,6 +115,40 @@ def panel_source(driver, label: str) -> str | None:
         """,
         label,
     )
+
+
+def watch_panel(driver, label: str) -> None:
+    """Record in the page the wall-clock time (ms) of every new ``src`` of the panel ``label``.
+
+    Read them back with :func:`panel_updates`; a MutationObserver catches the change when the
+    browser applies it, independent of how often the caller polls.
+    """
+    driver.execute_script(
+        """
+        const label = arguments[0];
+        window.__z3dPanelUpdates = [];
+        let last = null;
+        const current = () => {
+            const node = [...document.querySelectorAll('*')].find(
+                (e) => e.childElementCount === 0 && e.textContent.trim() === label);
+            if (!node) return null;
+            const img = document.evaluate('following::img[1]', node, null,
+                XPathResult.FIRST_ORDERED_NODE_TYPE, null).singleNodeValue;
+            return img ? img.src : null;
+        };
+        last = current();
+        new MutationObserver(() => {
+            const src = current();
+            if (src !== last) { last = src; window.__z3dPanelUpdates.push(Date.now()); }
+        }).observe(document.body, {subtree: true, childList: true, attributes: true, attributeFilter: ['src']});
+        """,
+        label,
+    )
+
+
+def panel_updates(driver) -> list[float]:
+    """Wall-clock times (seconds) at which the watched panel changed (:func:`watch_panel`)."""
+    return [t / 1000.0 for t in driver.execute_script("return window.__z3dPanelUpdates || [];")]
 
 
 def _png_pixels(png: bytes) -> np.ndarray:
