@@ -42,6 +42,15 @@ def test_bad_sources(tmp_path):
     assert result.exit_code == 2 and "--sources" in result.output
 
 
+def test_port_in_use_is_an_error():
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        result = _run("--port", str(port))
+    assert result.exit_code == 2 and f"--port:127.0.0.1:{port}isnotavailable" in _flat(result.output)
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

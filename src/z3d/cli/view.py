@@ -28,6 +28,16 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _check_port(port: int, option: str) -> None:
+    """Fail when something listens on ``port`` (viser would quietly take the next one)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError as err:
+            raise ValueError(f"{option}: 127.0.0.1:{port} is not available ({err.strerror})") from None
+
+
 def _rescale_K(K, size: tuple[int, int], to: tuple[int, int]):
     """``K`` of a ``size = (W, H)`` image on a ``to = (W', H')`` image (integer pixel centres)."""
     import numpy as np
@@ -136,6 +146,9 @@ def view(
             raise ValueError("--images and --targets: give both (the inputs of `z3d predict`) or neither")
         if not (png_scale > 0 and math.isfinite(png_scale)):
             raise ValueError(f"--png-scale: must be a positive number, got {png_scale}")
+        for value, option in ((port, "--port"), (control_port, "--control-port")):
+            if value:
+                _check_port(value, option)
         views = None
         if sources is not None:
             try:
@@ -161,6 +174,9 @@ def view(
     from z3d.viewer.engine import DEFAULT_NUM_STEPS, ViewerModels
 
     setup_runtime(RuntimeConfig(seed=seed, num_threads=threads))
+    stop = threading.Event()  # set by SIGINT / SIGTERM, also while the model loads
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
     models, model_error = None, None
     try:
         models = ViewerModels(model, inputs, device=device)
@@ -171,15 +187,14 @@ def view(
         inputs, models=models, model_error=model_error, port=port or _free_port(), num_samples=samples,
         num_steps=steps or DEFAULT_NUM_STEPS, seed=seed, out_dir=out, save_prediction=_saver(png_scale),
     )  # fmt: skip
-    control = ControlServer(app, port=control_port) if control_port is not None else None
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    typer.echo(f"z3d view: serving {app.url} (Ctrl+C to stop)")
-    if control is not None:
-        typer.echo(f"z3d view: control endpoint http://127.0.0.1:{control.port}/state")
-    sys.stdout.flush()
+    control = None
     try:
+        if control_port is not None:
+            control = ControlServer(app, port=control_port)
+        typer.echo(f"z3d view: serving {app.url} (Ctrl+C to stop)")
+        if control is not None:
+            typer.echo(f"z3d view: control endpoint http://127.0.0.1:{control.port}/state")
+        sys.stdout.flush()
         while not stop.wait(0.5):
             pass
     finally:
