@@ -105,3 +105,26 @@ def test_inputs_raise(tmp_path):
         inputs_from_scene(tmp_path / "nowhere")
     with pytest.raises(ValueError, match="--sources"):
         inputs_from_scene(default_scene_dir(), source_views=[0, 99])
+
+
+def test_worker_survives_a_failing_display():
+    errors, shown = [], []
+    ok = threading.Event()
+
+    def on_done(pred):
+        if pred.request.request_id == 1:
+            raise RuntimeError("display failed")
+        shown.append(pred.request.request_id)
+        ok.set()
+
+    worker = PredictionWorker(
+        _fake, on_start=lambda r: None, on_done=on_done, on_error=lambda r, e: errors.append(str(e))
+    )
+    try:
+        worker.submit(_request(1))
+        time.sleep(0.5)
+        worker.submit(_request(2))
+        assert ok.wait(10)
+    finally:
+        worker.stop()
+    assert errors == ["display failed"] and shown == [2]

@@ -143,10 +143,7 @@ class ViewerApp:
         )
         self.virtual_frustum = self._frustum_at_gizmo()
 
-        @self.gizmo.on_update
-        def _(event) -> None:
-            if event.phase == "end":  # "camera released"
-                self.submit(self._gizmo_cam_from_world(), released_at=time.perf_counter())
+        self.gizmo.on_update(self._on_gizmo)
 
         # Frame the scene from behind and above the first camera.
         world_from_cam = np.linalg.inv(inputs.cameras[0].cam_from_world)
@@ -169,6 +166,10 @@ class ViewerApp:
             "/virtual/frustum", fov=vertical_fov(self._K, H), aspect=W / H, scale=0.15 * self._scale,
             thickness=0.01 * self._scale, color=PREDICTION_COLOR,
         )  # fmt: skip
+
+    def _on_gizmo(self, event) -> None:
+        if event.phase == "end":  # "camera released": the drag is over
+            self.submit(self._gizmo_cam_from_world(), released_at=time.perf_counter())
 
     def _gizmo_cam_from_world(self) -> np.ndarray:
         return cam_from_world_from_viser(np.asarray(self.gizmo.wxyz), np.asarray(self.gizmo.position))
@@ -354,10 +355,11 @@ class ViewerApp:
             gt_img, _ = map_panel(gt.depth, cmap="turbo", vmin=lo, vmax=hi, units=units)
             self.gt_panel.image = gt_img
             self.gt_panel.visible = True
-            ok = (gt.depth > 0) & np.isfinite(pred.depth) & (pred.depth > 0)
-            if gt.depth.shape == pred.depth.shape and ok.any():
-                absrel = float(np.mean(np.abs(pred.depth[ok] - gt.depth[ok]) / gt.depth[ok]))
-                metrics = f" · AbsRel vs GT {absrel:.3f} (unaligned)"
+            if gt.depth.shape == pred.depth.shape:  # else the GT is on another pixel grid: no metric
+                ok = (gt.depth > 0) & np.isfinite(pred.depth) & (pred.depth > 0)
+                if ok.any():
+                    absrel = float(np.mean(np.abs(pred.depth[ok] - gt.depth[ok]) / gt.depth[ok]))
+                    metrics = f" · AbsRel vs GT {absrel:.3f} (unaligned)"
         else:
             self.gt_panel.visible = False
         node = self.server.scene.add_point_cloud(

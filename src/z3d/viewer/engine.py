@@ -415,18 +415,17 @@ class PredictionWorker:
                 if self._stopping:
                     return
                 request, self._pending = self._pending, None
-            self._on_start(request)
             try:
+                self._on_start(request)
                 prediction = self._predict(request)
-            except Exception as err:  # report any failure in the viewer and keep serving
+                if request.request_id != self.latest_id:
+                    with self._cond:
+                        self.num_superseded += 1
+                    continue
+                self._on_done(prediction)
+            except Exception as err:  # report any failure in the viewer, keep serving
                 if request.request_id == self.latest_id:
                     self._on_error(request, err)
-                continue
-            if request.request_id == self.latest_id:
-                self._on_done(prediction)
-            else:
-                with self._cond:
-                    self.num_superseded += 1
 
     def stop(self, timeout: float = 30.0) -> None:
         """Stop after the running prediction (if any); waiting requests are dropped."""

@@ -1,0 +1,93 @@
+"""The viewer app in-process with a stub model: the gizmo's release, saving without clobbering, stop."""
+
+from __future__ import annotations
+
+import socket
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from z3d.viewer.conventions import viser_from_cam_from_world
+from z3d.viewer.engine import ViewerPrediction
+from z3d.viewer.inputs import default_scene_dir, inputs_from_scene
+
+pytest.importorskip("viser", reason="the viewer needs viser (pip install z3d[viewer])")
+
+
+class _StubModels:
+    """Depth 2 everywhere, instantly; records the requests."""
+
+    method_names = ("Z3D",)
+    checkpoint = "stub"
+
+    def __init__(self) -> None:
+        self.requests = []
+
+    def predict(self, request):
+        self.requests.append(request)
+        depth = np.full((8, 8), 2.0, np.float32)
+        return ViewerPrediction(
+            request=request, depth=depth, depth_std=0.1 * depth, K=np.eye(3), points=np.zeros((1, 3), np.float32),
+            record=None, run_s=0.0,
+        )  # fmt: skip
+
+    def context(self):
+        return SimpleNamespace(points=np.zeros((1, 3), np.float32), colors=np.zeros((1, 3), np.uint8))
+
+
+def _wait_shown(app, request_id: int) -> dict:
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        shown = app.state()["shown"]
+        if shown and shown["request_id"] == request_id:
+            return shown
+        time.sleep(0.02)
+    raise TimeoutError(request_id)
+
+
+@pytest.fixture
+def app(tmp_path):
+    from z3d.viewer.app import ViewerApp
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    written = []
+
+    def save(directory, pred, name):
+        (directory / f"{name}.txt").write_text("x")
+        written.append(name)
+
+    viewer = ViewerApp(
+        inputs_from_scene(default_scene_dir()), models=_StubModels(), port=port, out_dir=tmp_path / "out",
+        save_prediction=save,
+    )  # fmt: skip
+    yield viewer
+    viewer.stop()
+    assert not viewer.worker._thread.is_alive()
+
+
+def test_gizmo_release_predicts_at_the_gizmo_pose(app):
+    first = _wait_shown(app, 1)
+    np.testing.assert_allclose(first["cam_from_world"], app.inputs.cameras[0].cam_from_world, atol=1e-9)
+    target = app.inputs.cameras[3].cam_from_world
+    app.gizmo.wxyz, app.gizmo.position = viser_from_cam_from_world(target)  # as a drag leaves it
+    app._on_gizmo(SimpleNamespace(phase="update"))  # still dragging: nothing yet
+    assert app.state()["latest_request"] == 1
+    app._on_gizmo(SimpleNamespace(phase="end"))
+    shown = _wait_shown(app, 2)
+    np.testing.assert_allclose(shown["cam_from_world"], target, atol=1e-9)
+    assert shown["gt_camera"] == app.inputs.cameras[3].name  # on a GT camera: the GT panel is shown
+
+
+def test_saves_never_overwrite(app):
+    _wait_shown(app, 1)
+    cams = [app.save_camera(), app.save_camera()]
+    preds = [app.save_prediction(), app.save_prediction()]
+    assert [p.name for p in cams] == ["camera_001.json", "camera_002.json"]
+    assert [p.name for p in preds] == ["prediction_001", "prediction_002"]
+    assert all((p / "virtual_001.txt").is_file() for p in preds)
+    with pytest.raises(ValueError, match="method"):
+        app.configure(method="LVSM")
