@@ -167,9 +167,16 @@ def test_view_in_browser_moves_camera_and_predicts(tmp_path):
         assert state["latest_request"] == bad_id and "cam_from_world" in state["error"], state
         assert client.wait_shown(client.snap(0), timeout=90)["gt_camera"] == "view 001"
 
+        # A progress bar while a (longer) prediction runs, none once it is shown.
+        request_id = client.configure(steps=30)
+        browser.wait_for(lambda: _visible_progress_bars(driver) or None, timeout=30, interval=0.05,
+                         what="progress bar while predicting")  # fmt: skip
+        assert client.wait_shown(request_id, timeout=90)["num_steps"] == 30
+        browser.wait_for(lambda: _visible_progress_bars(driver) == 0, timeout=30, what="progress bar hidden")
+
         # The method switch: the baselines at the same camera.
         for method in ("Reprojection", "DD"):
-            shown = client.wait_shown(client.configure(method=method), timeout=90)
+            shown = client.wait_shown(client.configure(method=method, steps=steps), timeout=90)
             assert shown["method"] == method and shown["gt_camera"] == "view 001"
     finally:
         if driver is not None:
@@ -177,6 +184,12 @@ def test_view_in_browser_moves_camera_and_predicts(tmp_path):
         code = _stop(process, tmp_path)
     assert code == 0, (tmp_path / "viewer.log").read_text()
     assert _port_is_free(port) and _port_is_free(control_port)
+
+
+def _visible_progress_bars(driver) -> int:
+    return driver.execute_script(
+        "return [...document.querySelectorAll('[role=progressbar]')].filter(e => e.offsetParent !== null).length"
+    )
 
 
 def _check_against_pipeline(pred_dir: Path, camera_json: Path, state: dict, shown: dict, pose) -> None:

@@ -211,7 +211,7 @@ class ViewerApp:
             self._place_gizmo(pose, None)
             self.submit(pose, released_at=time.perf_counter())
 
-        self.progress = gui.add_progress_bar(0.0, visible=False, animated=True)
+        self.progress = gui.add_progress_bar(100.0, visible=False, animated=True)  # striped: running
         self.status = gui.add_markdown(
             self._error_text(self.model_error) if self.model_error else "starting…"
         )
