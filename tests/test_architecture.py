@@ -28,7 +28,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("pipeline", "baselines"),
     ("train", "eval"),
     ("probes",),
-    ("demo",),
+    ("demo", "viewer"),
     ("cli",),
 ]
 LAYER_OF = {part: level for level, parts in enumerate(LAYERS) for part in parts}
