@@ -10,6 +10,9 @@
 #
 # STEP: features_1to1 z3d_s1 z3d_s2 dd_s1 dd_s2 lvsm (default: all, in that order); features_2to4
 # caches the 2->4 samples too, for longer stage-2 runs (--features, as in z3d_s1).
+# The camera-conditioning runs (docs/models.md): features_1to1, z3d_ablation (three 400-step arms:
+# rays_prior, pose12, rays), features_2to4_1600, z3d_rays_s1, z3d_rays_s2.
+# BF16=1 encodes the caches under bf16 autocast (only where the CPU has AMX; fp32 elsewhere).
 # Re-runnable: a finished run (OUT/model/config.json) is skipped, a begun one (a non-empty OUT)
 # resumes from its last checkpoint (from step 0 when it has none: `z3d train` refuses a non-empty
 # OUT without --resume), a finished feature cache is kept. Each step's wall time goes to $R/train_toy.log.
@@ -48,7 +51,7 @@ train() { # OUT CMD...: skip a finished run, resume a begun one
 features() { # SETTING SPLIT
   [[ -f $C/toy_$1_$2/index.json ]] && { echo "skip cache $1 $2 (finished)"; return; }
   timed "features_$1_$2" z3d features --backbone "$BB" --data "$D" --split "$2" --setting "$1" \
-    --out "$C/toy_$1_$2" --bf16 --batch-size 16
+    --out "$C/toy_$1_$2" ${BF16:+--bf16} --batch-size 16
 }
 
 step_features_1to1() { features 1to1 train && features 1to1 test; }
@@ -79,6 +82,38 @@ step_dd_s1() {
 step_dd_s2() {
   train "$R/dd_s2" z3d train dd --preset dd_toy_2to4 --data "$D" --backbone "$BB" --init "$R/dd_s1/model" \
     --out "$R/dd_s2" --threads 1 --steps 600
+}
+
+# Camera conditioning at equal compute: stage 1 (1->1), 400 steps x 16 from the cache, seed 0, EMA
+# 0.99 (a 400-step run needs a short average), one arm per DiTConfig.camera_conditioning.
+step_z3d_ablation() {
+  local c
+  for c in rays_prior pose12 rays; do
+    train "$R/abl_$c" z3d train z3d --config toy --stage 1 --backbone "$BB" --data "$D" \
+      --features "$C/toy_1to1_train" --out "$R/abl_$c" --threads 1 \
+      --set data.val_features="$C/toy_1to1_test" --set train.seed=0 --set train.steps=400 \
+      --set train.val_every=200 --set train.ckpt_every=100 --set train.ema_decay=0.99 \
+      --set model.dit.camera_conditioning=$c
+  done
+}
+# The shipped Z3D (rays_prior): 1400 stage-1 steps from the cache, then stage 2 from a cache of
+# 1600 random 2->4 sequences (a full 2->4 cache would take ~45 min on 2 AVX2 cores).
+step_features_2to4_1600() {
+  [[ -f $C/toy_2to4_train_1600/index.json ]] && { echo "skip cache 2to4 1600 (finished)"; return; }
+  timed features_2to4_1600 z3d features --backbone "$BB" --data "$D" --split train --setting 2to4 \
+    --length 1600 --out "$C/toy_2to4_train_1600" ${BF16:+--bf16} --batch-size 8
+}
+step_z3d_rays_s1() {
+  train "$R/ship_s1" z3d train z3d --config toy --stage 1 --backbone "$BB" --data "$D" \
+    --features "$C/toy_1to1_train" --out "$R/ship_s1" --threads 1 \
+    --set data.val_features="$C/toy_1to1_test" --set train.seed=0 --set train.steps=1400 \
+    --set train.val_every=700 --set train.ckpt_every=100 --set model.dit.camera_conditioning=rays_prior
+}
+step_z3d_rays_s2() {
+  train "$R/ship_s2" z3d train z3d --config toy --stage 2 --backbone "$BB" --data "$D" \
+    --features "$C/toy_2to4_train_1600" --init "$R/ship_s1/model" --out "$R/ship_s2" --threads 1 \
+    --set train.seed=0 --set train.steps=300 --set train.ckpt_every=100 \
+    --set model.dit.camera_conditioning=rays_prior
 }
 
 # LVSM does not use the 3DFM (it renders RGB; the 3DFM reads its output at evaluation).

@@ -233,7 +233,7 @@ def test_raises(pipe, image_paths, tmp_path):
         pipe(image_paths, **good, targets_image_size=(56, 56))
 
 
-@pytest.mark.parametrize("conditioning", ["pose12", "rays", "rays_prior"])
+@pytest.mark.parametrize("conditioning", ["pose12", "rays", "rays_prior", "rays_warp"])
 def test_target_intrinsics_reach_the_depth_only_with_ray_conditionings(conditioning: str) -> None:
     """The paper's pose12 ignores a target's K; rays (and the prior) carry it."""
     import dataclasses
@@ -253,7 +253,7 @@ def test_target_intrinsics_reach_the_depth_only_with_ray_conditionings(condition
     for fx in (30.0, 60.0):
         K = torch.tensor([[[fx, 0.0, 27.5], [0.0, fx, 27.5], [0.0, 0.0, 1.0]]], dtype=torch.float64)
         pred = pipe(images, targets_cam_from_world=cams[2:], targets_K=K, source_cam_from_world=cams[:2],
-                    num_steps=2, seed=0)  # fmt: skip
+                    num_steps=2, seed=0, fov_tolerance=None)  # fmt: skip  # pose12 would refuse fx 60
         depths.append(pred.depth)
     differs = (depths[0] - depths[1]).abs().max() > 1e-6
     assert bool(differs) == (conditioning != "pose12")

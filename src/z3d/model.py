@@ -33,7 +33,7 @@ from z3d.diffusion.schedules import (
     FlowMatchingConfig,
 )
 from z3d.geometry.cameras import pose_vector_12d
-from z3d.geometry.rays import patch_plucker_rays, reprojected_depth, reprojection_prior
+from z3d.geometry.rays import patch_plucker_rays, reprojected_depth, reprojection_prior, warp_source_indices
 from z3d.utils.shapes import check_shapes
 
 
@@ -145,6 +145,7 @@ class Z3DModel(FrozenEncoderFlowModel):
         pose_scale: torch.Tensor,
         grid: tuple[int, int],
         source_depth: torch.Tensor | None = None,
+        source_taps: Sequence[torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """Per-token camera features of the targets and the sources for the DiT's conditioning.
 
@@ -157,7 +158,9 @@ class Z3DModel(FrozenEncoderFlowModel):
             K_src, K_tgt: their intrinsics in pixels of the backbone's input images.
             pose_scale: source 0's median depth in the poses' units, per sample.
             grid: the patch grid.
-            source_depth: the 3DFM's depth of the sources (any units; ``"rays_prior"`` only).
+            source_depth: the 3DFM's depth of the sources (any units; ``"rays_prior"``, ``"rays_warp"``).
+            source_taps: the sources' patch tokens of every tap (``"rays_warp"``: its warped
+                tokens are the ``target_tap`` ones, standardised as the target tokens are).
 
         Returns:
             ``(target_geometry, source_geometry)``; ``(None, None)`` for ``"pose12"``.
@@ -186,7 +189,21 @@ class Z3DModel(FrozenEncoderFlowModel):
             depth_n, K_src, cam_from_world_src, K_tgt, cam_from_world_tgt, translation_scale=inv_scale
         )  # [B, S_tgt, H, W]
         prior = reprojection_prior(depth_tgt, grid=grid, patch_size=patch, cells=dit.prior_cells)
-        return torch.cat([tgt_rays, prior.to(tgt_rays.device)], dim=-1), src_rays
+        target = torch.cat([tgt_rays, prior.to(tgt_rays.device)], dim=-1)  # [B, S_tgt, P, 6 + prior]
+        if dit.camera_conditioning == "rays_warp":
+            if source_taps is None:
+                raise ValueError("source_taps: camera_conditioning='rays_warp' needs the source tokens")
+            index, valid = warp_source_indices(
+                depth_tgt, K_tgt, cam_from_world_tgt, K_src, cam_from_world_src,
+                grid=grid, patch_size=patch, translation_scale=inv_scale,
+            )  # fmt: skip  # [B, S_tgt, P]
+            tokens = source_taps[self.backbone.target_tap]  # [B, S_src, P, C]
+            flat = self.standardizer.normalize(tokens.float()).flatten(1, 2).cpu()  # [B, S_src*P, C]
+            B, S_tgt, P = index.shape
+            warped = torch.gather(flat, 1, index.reshape(B, S_tgt * P, 1).expand(-1, -1, flat.shape[-1]))
+            warped = warped.reshape(B, S_tgt, P, -1) * valid[..., None]  # [B, S_tgt, P, C]
+            target = torch.cat([target, warped.to(target.dtype), valid[..., None].to(target.dtype)], dim=-1)
+        return target, src_rays
 
     @torch.no_grad()
     def decode(

@@ -217,7 +217,7 @@ def test_config_roundtrip_and_presets() -> None:
 
 
 # -- camera conditioning ---------------------------------------------------------------------
-@pytest.mark.parametrize("conditioning", ["rays", "rays_prior"])
+@pytest.mark.parametrize("conditioning", ["rays", "rays_prior", "rays_warp"])
 def test_ray_conditionings_read_per_token_geometry(conditioning: str) -> None:
     cfg = _config(camera_conditioning=conditioning, prior_cells=2)
     model = _randomize(DiT(cfg)).eval()

@@ -36,7 +36,6 @@ app = typer.Typer(
 )
 
 
-
 @app.callback()
 def _root(
     debug: bool = typer.Option(

@@ -18,7 +18,9 @@ Camera conditioning (``DiTConfig.camera_conditioning``): ``"pose12"`` is the pap
 patch-centre Plücker ray to that token and of every source token's ray to its context entry
 (this carries the intrinsics). ``"rays_prior"`` also adds, to each target token, an embedding
 of the sources' depth reprojected into that patch (log-depth and coverage on a sub-grid of
-cells). The per-token features are computed outside the DiT (:mod:`z3d.geometry.rays`,
+cells). ``"rays_warp"`` adds, on top of that, the token-space reprojection: the
+(standardised) target-tap token of the source patch that sees the target patch's surface, and
+a flag saying whether one does. The per-token features are computed outside the DiT (:mod:`z3d.geometry.rays`,
 :meth:`z3d.model.Z3DModel.camera_geometry`); the DiT only embeds them.
 
 Width = token dim (DECISIONS §9): a narrower DiT cannot fit the velocity of 2048-d tokens.
@@ -44,8 +46,8 @@ from z3d.layers.mlp import Mlp
 from z3d.layers.rope import RotaryEmbedding2D
 from z3d.utils.shapes import check_shapes
 
-CameraConditioning = Literal["pose12", "rays", "rays_prior"]
-CAMERA_CONDITIONINGS: tuple[str, ...] = ("pose12", "rays", "rays_prior")
+CameraConditioning = Literal["pose12", "rays", "rays_prior", "rays_warp"]
+CAMERA_CONDITIONINGS: tuple[str, ...] = ("pose12", "rays", "rays_prior", "rays_warp")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -76,7 +78,8 @@ class DiTConfig:
         pose_encoder: the pose encoder; its output width is ``width``.
         camera_conditioning: ``"pose12"`` (the paper: adaLN only), ``"rays"`` (+ per-token
             Plücker rays of targets and sources), ``"rays_prior"`` (+ the reprojected source
-            depth per target token); see the module docstring.
+            depth per target token), ``"rays_warp"`` (+ the warped source token); see the
+            module docstring.
         prior_cells: cells per patch side of the reprojected-depth prior (``"rays_prior"``).
     """
 
@@ -142,6 +145,8 @@ class DiTConfig:
             return PLUCKER_DIM
         if self.camera_conditioning == "rays_prior":
             return PLUCKER_DIM + prior_dim(self.prior_cells)
+        if self.camera_conditioning == "rays_warp":  # + the warped source token and its validity
+            return PLUCKER_DIM + prior_dim(self.prior_cells) + self.in_dim + 1
         return 0
 
     @property

@@ -224,7 +224,7 @@ def sigma_band_losses(pipeline: Z3DPipeline, samples, config: DiagnosticsConfig)
         tgt_geo, src_geo = model.camera_geometry(
             cam_from_world_src=src.cam_from_world[None], K_src=src.K[None],
             cam_from_world_tgt=tgt.cam_from_world[None], K_tgt=tgt.K[None],
-            pose_scale=scale, grid=grid, source_depth=source_depth,
+            pose_scale=scale, grid=grid, source_depth=source_depth, source_taps=taps,
         )  # fmt: skip
         gen = torch.Generator().manual_seed(sample_seed(config.seed, sid))
         noise = torch.randn(x0.shape, generator=gen).to(device)

@@ -12,6 +12,8 @@ invariant to the world frame and to the scene's units.
   source point wins, as the reprojection baseline), then pooled per patch on a ``cells x cells``
   sub-grid: the log of the mean observed depth of each cell and the fraction of its pixels
   that some source point reached (its coverage). Unobserved cells read 0 / 0.
+* :func:`warp_source_indices`: the same reprojection in token space: for every target patch,
+  the source patch that sees its surface, so a source's own token can be handed to it.
 
 Conventions: OpenCV cameras, ``K`` in pixels, pixel (row i, col j) centred at ``(u, v) = (j, i)``.
 """
@@ -186,5 +188,72 @@ __all__ = [
     "prior_dim",
     "reprojected_depth",
     "reprojection_prior",
+    "warp_source_indices",
     "zbuffer_splat",
 ]
+
+
+def warp_source_indices(
+    depth_tgt: torch.Tensor,
+    K_tgt: torch.Tensor,
+    cam_from_world_tgt: torch.Tensor,
+    K_src: torch.Tensor,
+    cam_from_world_src: torch.Tensor,
+    *,
+    grid: tuple[int, int],
+    patch_size: int,
+    translation_scale: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """For every target patch, the source patch that sees its surface (token-space reprojection).
+
+    The surface point of a target patch is its centre ray at the patch's mean observed depth
+    (``depth_tgt``, e.g. :func:`reprojected_depth`); it is projected into every source, and the
+    first source (source 0 first) in whose image it lands gives the patch it falls in.
+
+    Returns:
+        ``(index, valid)``: the flat source-token index ``s * P + p`` into the sources' patch
+        tokens, and whether the patch had an observed depth and landed in some source.
+
+    Shapes:
+        depth_tgt [B, S_tgt, H, W] (normalised units, 0 = unobserved), K_tgt [B, S_tgt, 3, 3],
+        cam_from_world_tgt [B, S_tgt, 4, 4], K_src [B, S_src, 3, 3], cam_from_world_src
+        [B, S_src, 4, 4], translation_scale [B] -> index [B, S_tgt, P] int64, valid [B, S_tgt, P].
+    """
+    B, S_tgt, H, W = depth_tgt.shape
+    S_src = cam_from_world_src.shape[1]
+    h, w = grid
+    P = h * w
+    observed = (depth_tgt > 0).double()
+    cells = depth_tgt.double().reshape(B, S_tgt, h, patch_size, w, patch_size)
+    obs = observed.reshape(B, S_tgt, h, patch_size, w, patch_size)
+    count = obs.sum(dim=(3, 5)).reshape(B, S_tgt, P)
+    z = (cells * obs).sum(dim=(3, 5)).reshape(B, S_tgt, P) / count.clamp(min=1)  # mean observed depth
+    uv = patch_centers(grid, patch_size, device=depth_tgt.device)  # [P, 2]
+    Kt = K_tgt.double()
+    x = (uv[None, None, :, 0] - Kt[..., 0:1, 2]) / Kt[..., 0:1, 0] * z  # [B, S_tgt, P]
+    y = (uv[None, None, :, 1] - Kt[..., 1:2, 2]) / Kt[..., 1:2, 1] * z
+    p_tgt = torch.stack([x, y, z], dim=-1)  # [B, S_tgt, P, 3] in the target camera (normalised units)
+    scale = translation_scale.double()[:, None, None]
+    ref = cam_from_world_src.double()[:, :1]  # [B, 1, 4, 4]
+    tgt_in_ref = relative_pose(cam_from_world_tgt.double(), ref)  # tgt <- ref
+    src_in_ref = relative_pose(cam_from_world_src.double(), ref)  # src <- ref
+    tgt_in_ref[..., :3, 3] *= scale
+    src_in_ref[..., :3, 3] *= scale
+    ref_from_tgt = torch.linalg.inv(tgt_in_ref)  # [B, S_tgt, 4, 4]
+    p_ref = p_tgt @ ref_from_tgt[..., :3, :3].transpose(-1, -2) + ref_from_tgt[..., None, :3, 3]
+    index = torch.zeros(B, S_tgt, P, dtype=torch.long, device=depth_tgt.device)
+    valid = torch.zeros(B, S_tgt, P, dtype=torch.bool, device=depth_tgt.device)
+    for s in reversed(range(S_src)):  # source 0 last, so it wins where several see the point
+        T = src_in_ref[:, s][:, None]  # [B, 1, 4, 4]
+        p_src = p_ref @ T[..., :3, :3].transpose(-1, -2) + T[..., None, :3, 3]  # [B, S_tgt, P, 3]
+        Ks = K_src.double()[:, s][:, None]  # [B, 1, 3, 3]
+        zs = p_src[..., 2]
+        zs_safe = torch.where(zs > 1e-9, zs, torch.ones_like(zs))
+        u = Ks[..., 0:1, 0] * p_src[..., 0] / zs_safe + Ks[..., 0:1, 2]
+        v = Ks[..., 1:2, 1] * p_src[..., 1] / zs_safe + Ks[..., 1:2, 2]
+        col, row = torch.floor((u + 0.5) / patch_size), torch.floor((v + 0.5) / patch_size)
+        lands = (zs > 1e-9) & (col >= 0) & (col < w) & (row >= 0) & (row < h) & (count > 0)
+        flat = (s * P + row.clamp(0, h - 1) * w + col.clamp(0, w - 1)).long()
+        index = torch.where(lands, flat, index)
+        valid = valid | lands
+    return index, valid

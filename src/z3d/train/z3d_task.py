@@ -272,13 +272,14 @@ class Z3DTrainModule(nn.Module):
                 "(rerun `z3d features`) or on-the-fly samples"
             )
         source_depth = batch.source_depth
-        if conditioning == "rays_prior" and source_depth is None:
+        if conditioning in ("rays_prior", "rays_warp") and source_depth is None:
             source_depth = z3d.backbone.decode_depth(list(taps), grid=grid).depth.float()  # [B, S_src, H, W]
         return z3d.camera_geometry(
             cam_from_world_src=batch.cam_from_world_src.cpu(), K_src=batch.K_src.cpu(),
             cam_from_world_tgt=batch.cam_from_world_tgt.cpu(), K_tgt=batch.K_tgt.cpu(),
             pose_scale=batch.depth_scale.cpu(), grid=grid,
             source_depth=None if source_depth is None else source_depth.cpu(),
+            source_taps=[t.cpu() for t in taps],
         )  # fmt: skip
 
 
