@@ -113,3 +113,22 @@ def test_cli_compare(tmp_path) -> None:
     assert saved[0]["label"] == "run" and saved[0]["num_pairs"] == 4 and saved[0]["verdict"] == "Z3D better"
     missing = CliRunner().invoke(app, ["eval", "compare", str(tmp_path / "nothing")])
     assert missing.exit_code != 0 and "missing" in missing.output
+
+
+def test_cli_compare_against_another_run(tmp_path) -> None:
+    """--against pairs method a of each run with method b of another run of the same samples."""
+    new, old = tmp_path / "new", tmp_path / "old"
+    for run, values in ((new, [0.1, 0.12, 0.11, 0.13]), (old, [0.2, 0.25, 0.22, 0.21])):
+        run.mkdir()
+        rows = _rows(values, [0.15] * 4)  # the same Reprojection in both: never compared here
+        (run / "samples.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    out = tmp_path / "cmp.json"
+    result = CliRunner().invoke(
+        app,
+        ["eval", "compare", str(new), "--a", "Z3D", "--b", "Z3D", "--against", str(old),
+         "--metrics", "abs_rel", "--json", str(out)],
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    saved = json.loads(out.read_text())[0]
+    assert saved["b"] == "Z3D (old)" and saved["num_pairs"] == 4
+    assert saved["mean_diff"] == pytest.approx(-0.105) and saved["verdict"] == "Z3D better"

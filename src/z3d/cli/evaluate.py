@@ -201,6 +201,11 @@ def compare(
     num_bootstrap: int = typer.Option(10_000, "--bootstrap", min=1, help="bootstrap resamples"),
     seed: int = typer.Option(0, "--seed", help="bootstrap seed"),
     json_out: Path | None = typer.Option(None, "--json", help="also write the comparisons as JSON here"),
+    against: Path | None = typer.Option(
+        None,
+        "--against",
+        help="take method b from this run instead (e.g. Z3D of another model, same samples)",
+    ),
 ) -> None:
     """Paired comparison of two methods per run: mean difference, 95 % bootstrap CI, win rate."""
     from z3d.eval.compare import format_comparisons, paired_comparison
@@ -211,16 +216,26 @@ def compare(
     run_labels = [r.name for r in runs] if labels is None else list(_split_list(labels, "--labels"))
     if len(run_labels) != len(runs):
         raise typer.BadParameter(f"--labels: {len(run_labels)} labels for {len(runs)} runs")
+    other: list[dict] = []
+    b_name = b
+    if against is not None:
+        path = against / SAMPLES_NAME
+        if not path.is_file():
+            raise typer.BadParameter(f"{path}: missing (run `z3d eval ... --out {against}` first)")
+        b_name = f"{b} ({against.name})"
+        other = [{**row, "method": b_name} for row in read_results(path) if row.get("method") == b]
     results = []
     for run, label in zip(runs, run_labels):
         path = run / SAMPLES_NAME
         if not path.is_file():
             raise typer.BadParameter(f"{path}: missing (run `z3d eval ... --out {run}` first)")
         rows = read_results(path)
+        if against is not None:
+            rows = [row for row in rows if row.get("method") == a] + other
         for metric in names:
             try:
                 result = paired_comparison(
-                    rows, a=a, b=b, metric=metric, group=group, num_bootstrap=num_bootstrap, seed=seed
+                    rows, a=a, b=b_name, metric=metric, group=group, num_bootstrap=num_bootstrap, seed=seed
                 )
             except ValueError as err:
                 raise typer.BadParameter(f"{path}: {err}") from None
