@@ -52,7 +52,26 @@ def test_cli_eval_and_demo(eval_bundle, eval_world, tmp_path):
     assert result.exit_code != 0 and "NeRF" in result.output
     result = runner.invoke(
         app, ["demo", "--bundle", str(eval_bundle), "--scenes", str(eval_world), "--out", str(tmp_path / "d"),
-              "--num-steps", "1", "--samples", "2", "--max-per-scene", "1", "--protocols", "1to1"],
+              "--num-steps", "1", "--samples", "2", "--max-per-scene", "1", "--protocols", "1to1",
+              "--solver", "unipc"],
     )  # fmt: skip
     assert result.exit_code == 0, result.output
     assert "1to1 on the demo scenes" in result.output and "qualitative.png" in result.output
+    rows = [json.loads(line) for line in (tmp_path / "d" / "1to1" / "samples.jsonl").read_text().splitlines()]
+    assert {r["method"]: r["solver"] for r in rows} == {
+        "Z3D": "unipc", "DD": "unipc", "LVSM+3DFM": None, "Reprojection": None, "3DFM oracle": None
+    }  # fmt: skip
+    timings = json.loads((tmp_path / "d" / "timings.json").read_text())
+    assert timings["total_s"] > 0 and timings["solver"] == "unipc"
+
+
+def test_cli_eval_records_the_solver(eval_bundle, eval_world, tmp_path):
+    runner = CliRunner()
+    args = ["eval", "--checkpoint", str(eval_bundle), "--data", str(eval_world), "--protocol", "1to1",
+            "--num-steps", "2", "--max-per-bucket", "1", "--methods", "Z3D,DD"]  # fmt: skip
+    result = runner.invoke(app, [*args, "--out", str(tmp_path / "h"), "--solver", "heun"])
+    assert result.exit_code == 0, result.output
+    rows = [json.loads(line) for line in (tmp_path / "h" / "samples.jsonl").read_text().splitlines()]
+    assert len(rows) == 4 and {r["solver"] for r in rows} == {"heun"}
+    result = runner.invoke(app, [*args, "--out", str(tmp_path / "bad"), "--solver", "rk4"])
+    assert result.exit_code != 0 and "rk4" in result.output

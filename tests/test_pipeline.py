@@ -224,3 +224,24 @@ def test_raises(pipe, image_paths, tmp_path):
         pipe([broken], **good)
     with pytest.raises(ValueError, match=r"targets_image_size\[0\].*aspect"):
         pipe(image_paths, **good, targets_image_size=(56, 56))
+
+
+def test_solver_is_passed_to_the_sampler(pipe, image_paths, monkeypatch):
+    import z3d.diffusion.sampling as sampling
+
+    kw = dict(targets_cam_from_world=_cameras(1), targets_K=_K(1), num_steps=2, seed=3)
+    seen = []
+    real = sampling.sample_flow
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs["solver"])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(sampling, "sample_flow", spy)
+    euler = pipe(image_paths[:1], **kw)
+    heun = pipe(image_paths[:1], **kw, solver="heun")
+    assert seen == ["euler", "heun"]
+    assert not torch.allclose(euler.depth, heun.depth)  # 2 Heun steps evaluate the model 3 times
+    assert torch.allclose(pipe(image_paths[:1], **kw, solver="heun").depth, heun.depth)  # seeded
+    with pytest.raises(ValueError, match="solver.*known: euler, heun, unipc"):
+        pipe(image_paths[:1], **kw, solver="ddim")

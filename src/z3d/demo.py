@@ -7,20 +7,24 @@ furnished only with public-domain (CC0) models (``z3d/assets/toy/scenes``, attri
 (:mod:`z3d.eval.runner`) for 1→1 and 2→4 with every method, prints the metric table, and
 writes the figures (qualitative grid, depth gradients, point clouds, Z3D's uncertainty from
 several samples) and, per kept sample, colour depth PNGs and ``.ply`` point clouds of the
-predicted targets beside the ground truth.
+predicted targets beside the ground truth. ``timings.json`` says where the wall-clock time
+went (:data:`TIMINGS_NAME`: model load, the 3DFM, sampling, decoding, metrics, figures).
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from z3d.eval.runner import EvalConfig
+from z3d.utils.timing import StageTimes, collect_times, timed
 
-__all__ = ["DemoConfig", "DemoResult", "demo_scenes_root", "run_demo"]
+__all__ = ["TIMINGS_NAME", "DemoConfig", "DemoResult", "demo_scenes_root", "run_demo"]
 
 SCENES_DIR = "scenes"
+TIMINGS_NAME = "timings.json"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -33,9 +37,10 @@ class DemoConfig:
         protocols: settings to run.
         max_per_scene: sequences per scene and overlap bucket.
         max_scenes_records: records (figures / exports) kept per bucket.
-        num_steps: Euler steps of Z3D and DD.
+        num_steps: solver steps of Z3D and DD.
         num_samples: Z3D samples per target (their spread is the uncertainty map).
         seed: noise seed.
+        solver: the ODE solver of Z3D and DD (:data:`z3d.diffusion.sampling.SOLVERS`).
     """
 
     bundle: str = "toy"
@@ -46,14 +51,16 @@ class DemoConfig:
     num_steps: int = 50
     num_samples: int = 4
     seed: int = 0
+    solver: str = "euler"
 
 
 @dataclass(frozen=True, kw_only=True)
 class DemoResult:
-    """The tables (per protocol: ``{group: {method: {metric: mean}}}``) and every written file."""
+    """The tables (per protocol: ``{group: {method: {metric: mean}}}``), every written file, the timings."""
 
     tables: dict[str, dict]
     files: list[Path]
+    timings: dict
 
 
 def demo_scenes_root(bundle_root: Path) -> Path:
@@ -94,9 +101,7 @@ def run_demo(
         config: what to run.
         progress: called with ``(protocol, done, total)`` after each sample.
     """
-    from z3d.eval.loading import build_methods, method_sources
-    from z3d.eval.runner import evaluate
-    from z3d.eval.tables import summarize
+    from z3d.utils.io import write_json_atomic
     from z3d.zoo import resolve_bundle
 
     config = config or DemoConfig()
@@ -104,23 +109,49 @@ def run_demo(
     bundle = resolve_bundle(config.bundle)
     scenes = Path(config.scenes) if config.scenes is not None else demo_scenes_root(bundle.root)
     tables, files, loaded = {}, [], {}
-    for protocol in config.protocols:
-        sources = method_sources(bundle.root, protocol=protocol)
+    start = time.perf_counter()
+    with collect_times() as times:
+        for protocol in config.protocols:
+            files += _run_protocol(out, protocol, scenes, bundle.root, config, loaded, tables, progress)
+    timings = _timings(times, time.perf_counter() - start, config)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / TIMINGS_NAME, timings)
+    return DemoResult(tables=tables, files=[*files, out / TIMINGS_NAME], timings=timings)
+
+
+def _timings(times: StageTimes, total: float, config: DemoConfig) -> dict:
+    """Seconds per stage; ``predict/<method>`` includes the ``z3d/*`` stages inside Z3D's call."""
+    stages = {k: round(v, 3) for k, v in sorted(times.seconds.items())}
+    return {"total_s": round(total, 3), "stages_s": stages, "calls": dict(sorted(times.calls.items())),
+            "config": asdict(config), "solver": config.solver}  # fmt: skip
+
+
+def _run_protocol(out, protocol, scenes, bundle_root, config, loaded, tables, progress) -> list[Path]:
+    """One protocol of the demo: runner rows, the table and the figures; returns the files."""
+    from z3d.eval.loading import build_methods, method_sources
+    from z3d.eval.runner import evaluate
+    from z3d.eval.tables import summarize
+
+    with timed("load"):
+        sources = method_sources(bundle_root, protocol=protocol)
         if sources not in loaded:  # protocols sharing the same models load them once
             loaded[sources] = build_methods(
-                sources, num_steps=config.num_steps, num_samples=1, z3d_samples=config.num_samples
-            )
-        methods, backbone = loaded[sources]
-        eval_config = EvalConfig(
-            protocol=protocol, split="test", max_per_scene=config.max_per_scene,
-            save_predictions=config.max_scenes_records, seed=config.seed,
-        )  # fmt: skip
-        run_dir = out / protocol
-        rows = evaluate(
-            methods, scenes, run_dir, config=eval_config, backbone=backbone,
-            progress=None if progress is None else (lambda d, t, p=protocol: progress(p, d, t)),
-        )  # fmt: skip
+                sources, num_steps=config.num_steps, num_samples=1, z3d_samples=config.num_samples,
+                solver=config.solver,
+            )  # fmt: skip
+    methods, backbone = loaded[sources]
+    eval_config = EvalConfig(
+        protocol=protocol, split="test", max_per_scene=config.max_per_scene,
+        save_predictions=config.max_scenes_records, seed=config.seed,
+    )  # fmt: skip
+    run_dir = out / protocol
+    rows = evaluate(
+        methods, scenes, run_dir, config=eval_config, backbone=backbone,
+        progress=None if progress is None else (lambda d, t, p=protocol: progress(p, d, t)),
+    )  # fmt: skip
+    with timed("tables"):
         tables[protocol] = summarize(rows, run_dir, title=f"demo scenes, {protocol}")
-        files += [run_dir / "samples.jsonl", run_dir / "table.md", run_dir / "table.tex"]
+    files = [run_dir / "samples.jsonl", run_dir / "table.md", run_dir / "table.tex"]
+    with timed("figures"):
         files += _figures(run_dir / "figures", run_dir / "predictions")
-    return DemoResult(tables=tables, files=files)
+    return files

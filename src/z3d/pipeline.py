@@ -11,7 +11,8 @@ What a call does, in order:
 4. Resolve the scale (DECISIONS §5): a ``metric_scale`` the caller passes, else metric
    ``source_depth``, else a similarity fit of >= 2 posed source camera centres to the 3DFM's
    predicted ones, else the 3DFM's own units.
-5. Sample target tokens ``num_samples`` times (flow matching, ``num_steps`` Euler steps),
+5. Sample target tokens ``num_samples`` times (flow matching, ``num_steps`` steps of the
+   chosen ``solver``: Euler by default, :mod:`z3d.diffusion.sampling`),
    decode them with the frozen DPT head, return depth in the caller's units, and the
    per-pixel mean and standard deviation across samples.
 
@@ -36,6 +37,7 @@ from torch import nn
 from z3d.backbones.checkpoint import load_pretrained, load_state_dict_into, read_state_dict
 from z3d.backbones.checkpoint import save_pretrained as save_backbone
 from z3d.backbones.preprocess import PreprocessMode, preprocess_images
+from z3d.diffusion.sampling import Solver, get_solver
 from z3d.geometry.cameras import (
     camera_centers,
     similarity_fit,
@@ -47,6 +49,7 @@ from z3d.model import Z3DConfig, Z3DModel, relative_pose12
 from z3d.utils.config import config_from_dict, config_to_dict
 from z3d.utils.io import CONFIG_NAME, WEIGHTS_NAME, atomic_dir, read_json_object
 from z3d.utils.runtime import bf16_supported
+from z3d.utils.timing import timed
 
 ScaleSource = Literal["metric_scale", "source_depth", "source_poses", "3dfm"]
 Precision = Literal["auto", "no", "bf16"]
@@ -469,6 +472,7 @@ class Z3DPipeline:
         num_steps: int = 50,
         num_samples: int = 1,
         seed: int = 0,
+        solver: Solver = "euler",
     ) -> Z3DPrediction:
         """Synthesise depth at every target camera.
 
@@ -484,9 +488,11 @@ class Z3DPipeline:
             source_cam_from_world: optional poses of every source view, same world as the targets.
             source_depth: optional metric depth of the sources (only source 0's median is used).
             metric_scale: optional median z-depth of source 0 in the caller's units.
-            num_steps: Euler steps.
+            num_steps: solver steps (denoiser evaluations: :func:`z3d.diffusion.sampling.solver_nfe`).
             num_samples: independent samples; > 1 also gives the per-pixel std.
             seed: the noise seed (samples are reproducible per seed and device).
+            solver: the ODE solver, a name of :data:`z3d.diffusion.sampling.SOLVERS`
+                (``euler``, ``heun``, ``unipc``).
 
         Returns:
             A :class:`Z3DPrediction`.
@@ -497,7 +503,7 @@ class Z3DPipeline:
         """
         tgt_pose, tgt_K, src_pose, src_depth = _validate_call(
             targets_cam_from_world, targets_K, source_cam_from_world, source_depth, metric_scale,
-            num_steps=num_steps, num_samples=num_samples,
+            num_steps=num_steps, num_samples=num_samples, solver=solver,
         )  # fmt: skip
         src_images, orig_size = self._load_images(images)
         num_src = src_images.shape[0]
@@ -510,7 +516,7 @@ class Z3DPipeline:
         )  # [S_tgt, 3, 3]
         return self._run(
             src_images, tgt_pose, K_out, src_pose, src_depth, metric_scale,
-            num_steps=num_steps, num_samples=num_samples, seed=seed,
+            num_steps=num_steps, num_samples=num_samples, seed=seed, solver=solver,
         )  # fmt: skip
 
     def _run(
@@ -525,17 +531,19 @@ class Z3DPipeline:
         num_steps: int,
         num_samples: int,
         seed: int,
+        solver: Solver,
     ) -> Z3DPrediction:
         from z3d.diffusion.sampling import sample_tokens
 
         model, device = self.model, self.device
         backbone = model.backbone
-        with self._autocast():
+        with timed("z3d/3dfm_encode"), self._autocast():
             tokens = backbone.encode(src_images[None].to(device))
-        taps = [t.float() for t in tokens.patch_taps()]  # L x [1, S_src, P, C]
-        grid = tokens.grid
-        cams = backbone.predict_cameras(tokens)
-        src_pred = backbone.decode_depth(taps, grid=grid)  # depth in the 3DFM's units
+        with timed("z3d/3dfm_heads"):
+            taps = [t.float() for t in tokens.patch_taps()]  # L x [1, S_src, P, C]
+            grid = tokens.grid
+            cams = backbone.predict_cameras(tokens)
+            src_pred = backbone.decode_depth(taps, grid=grid)  # depth in the 3DFM's units
         d0 = src_pred.depth[0, 0]
         median_3dfm = float(d0[torch.isfinite(d0) & (d0 > 0)].median())
         scale, scale_source = self._resolve_scale(
@@ -553,7 +561,7 @@ class Z3DPipeline:
         gen = torch.Generator().manual_seed(seed)
         noise = torch.randn(num_samples, S_tgt, P, C, generator=gen).to(device)
         reps = [t.expand(num_samples, *t.shape[1:]) for t in taps]  # L x [N, S_src, P, C]
-        with self._autocast():
+        with timed("z3d/sampling"), self._autocast():
             x0 = sample_tokens(
                 model.denoiser,
                 sources=reps,
@@ -562,9 +570,11 @@ class Z3DPipeline:
                 config=model.config.flow,
                 noise=noise,
                 num_steps=num_steps,
+                solver=solver,
             )
-        target_tokens = model.standardizer.denormalize(x0.float())  # [N, S_tgt, P, C]
-        decoded = model.decode(target_tokens, grid=grid, sources=reps)
+        with timed("z3d/dpt_decode"):
+            target_tokens = model.standardizer.denormalize(x0.float())  # [N, S_tgt, P, C]
+            decoded = model.decode(target_tokens, grid=grid, sources=reps)
         samples = decoded.depth.float().cpu() * scale  # [N, S_tgt, H, W]
         src_K = cams.K[0].float().cpu().clone()
         src_K[:, :2, 2] -= 0.5  # VGGT's principal point (W/2, H/2) -> integer pixel centres
@@ -603,6 +613,7 @@ def _validate_call(
     *,
     num_steps: int,
     num_samples: int,
+    solver: str,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
     """Check every non-image input; returns them as float64 tensors (depth float32)."""
     tgt_pose = _as_tensor(targets_cam_from_world, "targets_cam_from_world")
@@ -630,6 +641,7 @@ def _validate_call(
         raise ValueError(f"metric_scale: must be a finite positive number, got {metric_scale}")
     if num_steps < 1 or num_samples < 1:
         raise ValueError(f"num_steps, num_samples: must be >= 1, got {num_steps}, {num_samples}")
+    get_solver(solver)  # an unknown name fails before any model work
     return tgt_pose, tgt_K, src_pose, src_depth
 
 

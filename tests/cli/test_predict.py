@@ -268,3 +268,12 @@ def test_colorize_orders_values():
     assert rgb.shape == (4, 5, 3) and (rgb[-1, -1] == 0).all()  # invalid -> black
     brightness = rgb[..., 1].astype(float).ravel()[:-1]  # the green channel rises along the ramp
     assert np.all(np.diff(brightness) >= 0) and brightness[-1] > brightness[0]
+
+
+def test_solver_option(setup, tmp_path):
+    result = CliRunner().invoke(_app(), [*_args(setup, tmp_path / "heun"), "--solver", "heun"])
+    assert result.exit_code == 0, result.output
+    assert len(json.loads((tmp_path / "heun" / "predictions.json").read_text())["targets"]) == 3
+    result = CliRunner().invoke(_app(), [*_args(setup, tmp_path / "bad"), "--solver", "rk4"])
+    assert result.exit_code != 0 and "rk4" in _flat(result.output)
+    assert not (tmp_path / "bad").exists()  # rejected before any model work

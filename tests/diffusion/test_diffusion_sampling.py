@@ -117,3 +117,113 @@ def test_sample_tokens_cache_on_off_identical() -> None:
     assert not torch.allclose(cached, noise, atol=1e-3)  # the trained-looking model did move x
     with pytest.raises(ValueError, match="noise"):
         sample_tokens(model, **kwargs, noise=torch.randn(1, 4, 6, 15))
+
+
+# -- solvers ---------------------------------------------------------------------------------
+from z3d.diffusion.sampling import (  # noqa: E402
+    SOLVER_NAMES,
+    SOLVERS,
+    get_solver,
+    scheduler_grid,
+    solver_nfe,
+    steps_for_nfe,
+)
+
+
+def test_solver_registry_names_and_schedulers() -> None:
+    assert SOLVER_NAMES == ("euler", "heun", "unipc")
+    for name, spec in SOLVERS.items():
+        assert spec.name == name and hasattr(diffusers, spec.scheduler)
+    with pytest.raises(ValueError, match="known: euler, heun, unipc"):
+        get_solver("dpm")
+    with pytest.raises(ValueError, match="solver"):
+        make_scheduler(shift=2.0, num_steps=4, solver="rk4")
+
+
+@pytest.mark.parametrize(
+    ("solver", "steps", "nfe"),
+    [("euler", 1, 1), ("euler", 50, 50), ("heun", 1, 1), ("heun", 2, 3), ("heun", 25, 49), ("unipc", 8, 8)],
+)
+def test_nfe_accounting(solver: str, steps: int, nfe: int) -> None:
+    assert solver_nfe(solver, steps) == nfe
+    calls = []
+
+    def velocity(x: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+        calls.append(sigma)
+        return torch.zeros_like(x)
+
+    sample_flow(velocity, torch.randn(1, 4), shift=ALPHA_1, num_steps=steps, solver=solver)
+    assert len(calls) == nfe  # the count the tables report is the count the model sees
+
+
+@pytest.mark.parametrize(("solver", "nfe", "steps"), [("euler", 16, 16), ("heun", 16, 8), ("heun", 2, 1),
+                                                      ("heun", 50, 25), ("unipc", 4, 4)])  # fmt: skip
+def test_steps_for_nfe_stays_within_the_budget(solver: str, nfe: int, steps: int) -> None:
+    assert steps_for_nfe(solver, nfe) == steps
+    assert solver_nfe(solver, steps) <= nfe < solver_nfe(solver, steps + 1)
+
+
+@pytest.mark.parametrize("solver", SOLVER_NAMES)
+@pytest.mark.parametrize("schedule", ["single_shift", "diffusers_default"])
+@pytest.mark.parametrize(("alpha", "steps"), [(ALPHA_1, 1), (ALPHA_1, 8), (ALPHA_4, 50), (1.0, 5)])
+def test_every_solver_uses_the_projects_sigmas(solver: str, schedule: str, alpha: float, steps: int) -> None:
+    """The grid a solver steps through, and the σ the denoiser sees, are the project's schedule."""
+    expected = inference_sigmas(steps, shift=alpha, schedule=schedule)
+    scheduler = make_scheduler(shift=alpha, num_steps=steps, schedule=schedule, solver=solver)
+    assert torch.allclose(scheduler_grid(scheduler, solver), expected, atol=1e-5, rtol=0)
+    seen = []
+
+    def velocity(x: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+        seen.append(float(sigma[0]))
+        return torch.zeros_like(x)
+
+    sample_flow(velocity, torch.randn(2, 3), shift=alpha, num_steps=steps, schedule=schedule, solver=solver)
+    grid = expected[:-1].tolist()
+    # Heun evaluates at the start of every step and again at its end (but never at σ = 0).
+    want = [grid[0]] + [s for s in grid[1:] for _ in range(2)] if solver == "heun" else grid
+    assert seen == pytest.approx(want, abs=1e-5)
+    if schedule == "single_shift" and alpha > 1 and steps > 1:  # no second shift at the clean end
+        assert seen[-1] == pytest.approx(float(shift_once(alpha)), abs=1e-5)
+
+
+def shift_once(alpha: float) -> torch.Tensor:
+    from z3d.diffusion.schedules import shift_sigmas
+
+    return shift_sigmas(torch.tensor(0.001, dtype=torch.float64), alpha)
+
+
+@pytest.mark.parametrize("solver", SOLVER_NAMES)
+@pytest.mark.parametrize("steps", [1, 2, 7])
+def test_every_solver_is_exact_on_a_straight_flow(solver: str, steps: int) -> None:
+    gen = torch.Generator().manual_seed(3)
+    x0, noise = torch.randn(2, 5, generator=gen), torch.randn(2, 5, generator=gen)
+    out = sample_flow(lambda x, s: noise - x0, noise, shift=ALPHA_1, num_steps=steps, solver=solver)
+    assert (out - x0).abs().max() < 1e-4
+
+
+def _gaussian_velocity(mean: float, std: float):
+    """The exact velocity of data ~ N(mean, std²) per coordinate (a curved flow)."""
+
+    def velocity(x: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+        sigma = sigma.reshape(-1, *([1] * (x.dim() - 1))).double()
+        alpha = 1 - sigma
+        var = alpha**2 * std**2 + sigma**2
+        x0 = mean + alpha * std**2 / var * (x.double() - alpha * mean)
+        return ((x.double() - x0) / sigma).float()
+
+    return velocity
+
+
+def test_heun_converges_faster_than_euler_on_a_curved_flow() -> None:
+    noise = torch.randn(4, 16, generator=torch.Generator().manual_seed(4))
+    exact = 2.0 + 0.5 * noise  # the ODE maps ε to mean + std·ε
+    velocity = _gaussian_velocity(2.0, 0.5)
+
+    def error(solver: str, steps: int) -> float:
+        return float(
+            (sample_flow(velocity, noise, shift=3.0, num_steps=steps, solver=solver) - exact).abs().max()
+        )
+
+    assert error("euler", 32) < 0.55 * error("euler", 16)  # first order: the error halves
+    assert error("heun", 16) < 0.25 * error("euler", 32)  # fewer evaluations (31 vs 32), far closer
+    assert error("heun", 32) < error("heun", 16)

@@ -42,6 +42,7 @@ from torch import nn
 from z3d.backbones.base import TokenBackbone
 from z3d.diffusion.dit import DiTConfig
 from z3d.diffusion.flow_model import FrozenEncoderFlowModel
+from z3d.diffusion.sampling import Solver
 from z3d.diffusion.schedules import (
     FlowMatchingConfig,
 )
@@ -324,6 +325,7 @@ class DepthDiffusionModel(FrozenEncoderFlowModel):
         scale: torch.Tensor | None = None,
         num_steps: int | None = None,
         generator: torch.Generator | None = None,
+        solver: Solver = "euler",
     ) -> DepthDiffusionPrediction:
         """Target depth from source images and target poses.
 
@@ -334,8 +336,9 @@ class DepthDiffusionModel(FrozenEncoderFlowModel):
             scale: source 0's median depth in the poses' units (DECISIONS §5: a metric scale
                 or depth the user has); ``None`` takes the 3DFM's own, and the poses are
                 then assumed to be in the 3DFM's units.
-            num_steps: Euler steps (default ``flow.num_inference_steps``).
+            num_steps: solver steps (default ``flow.num_inference_steps``).
             generator: RNG of the starting noise.
+            solver: the ODE solver (:data:`z3d.diffusion.sampling.SOLVERS`).
 
         Returns:
             Depth in the units of ``scale``.
@@ -354,8 +357,9 @@ class DepthDiffusionModel(FrozenEncoderFlowModel):
         scale = condition.median if scale is None else scale.float()
         pose12 = relative_pose12(cam_from_world_src0, cam_from_world_tgt, scale)
         patches = self.sample(
-            condition.taps, pose12, grid=condition.grid, num_steps=num_steps, generator=generator
-        )
+            condition.taps, pose12, grid=condition.grid, num_steps=num_steps, generator=generator,
+            solver=solver,
+        )  # fmt: skip
         depth = self.decode(patches, grid=condition.grid, scale=scale)
         return DepthDiffusionPrediction(depth=depth, log_ratio=patches, scale=scale)
 

@@ -16,7 +16,12 @@ def demo(
     max_per_scene: int = typer.Option(
         1, "--max-per-scene", min=1, help="sequences per scene and overlap bucket"
     ),
-    num_steps: int = typer.Option(50, "--num-steps", min=1, help="Euler steps of Z3D and DD"),
+    num_steps: int = typer.Option(50, "--num-steps", min=1, help="solver steps of Z3D and DD"),
+    solver: str = typer.Option(
+        "euler",
+        "--solver",
+        help="ODE solver of Z3D and DD: euler | heun | unipc (heun: 2 evaluations per step)",
+    ),
     samples: int = typer.Option(4, "--samples", min=1, help="Z3D samples per target (uncertainty map)"),
     protocols: str = typer.Option("1to1,2to4", "--protocols", help="comma list of 1to1, 2to4"),
     threads: int | None = typer.Option(None, "--threads", min=1, help="torch CPU threads"),
@@ -36,7 +41,7 @@ def demo(
     names = tuple(p.strip() for p in protocols.split(",") if p.strip())
     config = DemoConfig(
         bundle=bundle, scenes=None if scenes is None else str(scenes), protocols=names,
-        max_per_scene=max_per_scene, num_steps=num_steps, num_samples=samples,
+        max_per_scene=max_per_scene, num_steps=num_steps, num_samples=samples, solver=solver,
     )  # fmt: skip
     console = Console()
     start = time.perf_counter()
@@ -64,4 +69,6 @@ def demo(
         )
     for path in (p for p in result.files if p.suffix == ".png" and p.parent.name == "figures"):
         console.print(f"figure: {path}", markup=False, soft_wrap=True)
+    stages = ", ".join(f"{name} {sec:.1f}" for name, sec in result.timings["stages_s"].items())
+    console.print(f"seconds per stage: {stages}", markup=False, soft_wrap=True)
     console.print(f"{len(result.files)} files under {out} in {time.perf_counter() - start:.0f} s")

@@ -59,7 +59,12 @@ def run(
     ),
     dd: Path | None = typer.Option(None, "--dd", help="a DD model directory (overrides the bundle's)"),
     lvsm: Path | None = typer.Option(None, "--lvsm", help="an LVSM model directory (overrides the bundle's)"),
-    num_steps: int = typer.Option(50, "--num-steps", min=1, help="Euler steps of Z3D and DD"),
+    num_steps: int = typer.Option(50, "--num-steps", min=1, help="solver steps of Z3D and DD"),
+    solver: str = typer.Option(
+        "euler",
+        "--solver",
+        help="ODE solver of Z3D and DD: euler | heun | unipc (heun: 2 evaluations per step)",
+    ),
     samples: int = typer.Option(1, "--samples", min=1, help="samples averaged per target (Z3D, DD)"),
     max_per_scene: int | None = typer.Option(
         None, "--max-per-scene", min=1, help="first N sequences per scene and bucket"
@@ -109,7 +114,9 @@ def run(
         )  # fmt: skip
         sources = method_sources(checkpoint, protocol=protocol, dd=dd, lvsm=lvsm)
         names = _available_methods(sources, methods)
-        built, backbone = build_methods(sources, names=names, num_steps=num_steps, num_samples=samples)
+        built, backbone = build_methods(
+            sources, names=names, num_steps=num_steps, num_samples=samples, solver=solver
+        )
     except (ValueError, FileNotFoundError, KeyError) as err:
         raise typer.BadParameter(str(err)) from None
     console = Console()

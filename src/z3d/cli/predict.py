@@ -483,7 +483,10 @@ def predict(
     ),
     out: Path = typer.Option(..., "--out", help="output directory (written atomically)"),
     num_samples: int = typer.Option(1, "--num-samples", min=1, help="samples; > 1 also writes uncertainty"),
-    steps: int = typer.Option(50, "--steps", min=1, help="Euler steps"),
+    steps: int = typer.Option(50, "--steps", min=1, help="solver steps"),
+    solver: str = typer.Option(
+        "euler", "--solver", help="ODE solver: euler | heun | unipc (heun: 2 evaluations per step)"
+    ),
     seed: int = typer.Option(0, "--seed", help="noise seed"),
     metric_scale: float | None = typer.Option(
         None, "--metric-scale", help="source 0's median depth in your units"
@@ -494,11 +497,13 @@ def predict(
     overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing --out"),
 ) -> None:
     """Synthesise depth at target cameras from source images with a trained Z3D."""
+    from z3d.diffusion.sampling import get_solver
     from z3d.pipeline import Z3DPipeline
     from z3d.utils.io import atomic_dir
 
     all_images = [*images, *(more_images or [])]
     try:
+        get_solver(solver)
         if precision not in ("auto", "no", "bf16"):
             raise ValueError(f"--precision: {precision!r} is not one of auto, no, bf16")
         if not (png_scale > 0 and math.isfinite(png_scale)):
@@ -521,6 +526,7 @@ def predict(
         num_steps=steps,
         num_samples=num_samples,
         seed=seed,
+        solver=solver,
     )
     with atomic_dir(out) as tmp:
         rows = write_outputs(tmp, prediction, target_set, png_scale=png_scale)

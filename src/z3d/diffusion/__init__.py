@@ -7,7 +7,16 @@ diffusers; :mod:`z3d.diffusion.sampling` does so on first use.
 from z3d.diffusion.dit import DIT_PRESETS, ContextCache, DiT, DiTConfig, dit_tiny, dit_vggt_1b
 from z3d.diffusion.normalization import TokenStandardizer
 from z3d.diffusion.pose_encoder import PoseEncoder, PoseEncoderConfig
-from z3d.diffusion.sampling import make_scheduler, sample_flow, sample_tokens
+from z3d.diffusion.sampling import (
+    SOLVER_NAMES,
+    SOLVERS,
+    get_solver,
+    make_scheduler,
+    sample_flow,
+    sample_tokens,
+    solver_nfe,
+    steps_for_nfe,
+)
 from z3d.diffusion.schedules import (
     FlowMatchingConfig,
     add_noise,
@@ -22,6 +31,8 @@ from z3d.diffusion.schedules import (
 
 __all__ = [
     "DIT_PRESETS",
+    "SOLVERS",
+    "SOLVER_NAMES",
     "ContextCache",
     "DiT",
     "DiTConfig",
@@ -34,12 +45,15 @@ __all__ = [
     "dit_tiny",
     "dit_vggt_1b",
     "euler_step",
+    "get_solver",
     "inference_sigmas",
     "make_scheduler",
     "sample_flow",
     "sample_tokens",
     "sample_training_sigmas",
     "shift_sigmas",
+    "solver_nfe",
+    "steps_for_nfe",
     "velocity_target",
     "x0_from_velocity",
 ]

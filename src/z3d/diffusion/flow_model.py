@@ -16,7 +16,7 @@ from torch import nn
 from z3d.diffusion.dit import DiT, DiTConfig
 from z3d.diffusion.normalization import TokenStandardizer
 from z3d.diffusion.objective import flow_matching_loss
-from z3d.diffusion.sampling import sample_tokens
+from z3d.diffusion.sampling import Solver, sample_tokens
 from z3d.diffusion.schedules import FlowMatchingConfig
 
 
@@ -76,6 +76,7 @@ class FrozenEncoderFlowModel(nn.Module):
         grid: tuple[int, int],
         num_steps: int | None = None,
         generator: torch.Generator | None = None,
+        solver: Solver = "euler",
         use_cache: bool = True,
     ) -> torch.Tensor:
         """Sample de-standardised target tokens ``[B, S_tgt, P, C]`` (float32)."""
@@ -87,6 +88,7 @@ class FrozenEncoderFlowModel(nn.Module):
             config=self.config.flow,
             generator=generator,
             num_steps=num_steps,
+            solver=solver,
             use_cache=use_cache,
         )
         return self.standardizer.denormalize(tokens)

@@ -17,6 +17,7 @@ from pathlib import Path
 
 from torch import nn
 
+from z3d.diffusion.sampling import get_solver
 from z3d.eval.methods import (
     DD,
     LVSM,
@@ -80,11 +81,13 @@ def build_methods(
     num_samples: int = 1,
     z3d_samples: int | None = None,
     device: str = "cpu",
+    solver: str = "euler",
 ) -> tuple[list[EvalMethod], nn.Module]:
     """Load the requested methods (sharing one backbone); returns them and the backbone.
 
     ``num_samples`` are averaged per target by Z3D and DD; ``z3d_samples`` overrides Z3D's
-    (the demo draws several for its uncertainty map and one for DD).
+    (the demo draws several for its uncertainty map and one for DD). Z3D and DD sample with
+    ``num_steps`` steps of ``solver`` (:data:`z3d.diffusion.sampling.SOLVERS`).
 
     Raises:
         ValueError: an unknown method name, or a requested method whose model is missing.
@@ -94,6 +97,7 @@ def build_methods(
     from z3d.baselines.lvsm import LVSMPlus3DFM, load_lvsm
     from z3d.pipeline import Z3DPipeline
 
+    get_solver(solver)  # an unknown solver fails before any model is loaded
     unknown = [n for n in names if n not in METHOD_NAMES]
     if unknown:
         raise ValueError(f"methods: unknown {unknown} (known: {', '.join(METHOD_NAMES)})")
@@ -110,10 +114,12 @@ def build_methods(
         if name == Z3D:
             pipeline = Z3DPipeline.from_pretrained(sources.z3d, device=device, backbone=backbone)
             z3d_n = num_samples if z3d_samples is None else z3d_samples
-            methods.append(Z3DMethod(pipeline, num_steps=num_steps, num_samples=z3d_n))
+            methods.append(Z3DMethod(pipeline, num_steps=num_steps, num_samples=z3d_n, solver=solver))
         elif name == DD:
             model = load_depth_diffusion(sources.dd, backbone=backbone, device=device)
-            methods.append(DepthDiffusionMethod(model, num_steps=num_steps, num_samples=num_samples))
+            methods.append(
+                DepthDiffusionMethod(model, num_steps=num_steps, num_samples=num_samples, solver=solver)
+            )
         elif name == LVSM:
             methods.append(LVSMMethod(LVSMPlus3DFM(load_lvsm(sources.lvsm, device=device), backbone)))
         elif name == REPROJECTION:

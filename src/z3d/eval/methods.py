@@ -36,6 +36,7 @@ from z3d.baselines.depth_diffusion import DepthDiffusionModel
 from z3d.baselines.lvsm import LVSMPlus3DFM
 from z3d.baselines.reprojection import reproject_to_targets
 from z3d.data.sample import Z3DSample
+from z3d.diffusion.sampling import Solver, get_solver
 from z3d.model import source_depth_scale
 from z3d.pipeline import Z3DPipeline
 from z3d.utils.runtime import bf16_supported
@@ -78,10 +79,11 @@ class MethodOutput:
 
 
 class EvalMethod(Protocol):
-    """What the runner calls: a name, and target depth for one sample."""
+    """What the runner calls: a name, its ODE solver (None: not a sampler), target depth for one sample."""
 
     name: str
     is_oracle: bool
+    solver: str | None
 
     def predict(self, sample: Z3DSample, *, scale: float, seed: int) -> MethodOutput: ...
 
@@ -126,8 +128,11 @@ class Z3DMethod:
 
     name, is_oracle = Z3D, False
 
-    def __init__(self, pipeline: Z3DPipeline, *, num_steps: int = 50, num_samples: int = 1) -> None:
+    def __init__(
+        self, pipeline: Z3DPipeline, *, num_steps: int = 50, num_samples: int = 1, solver: Solver = "euler"
+    ) -> None:
         self.pipeline, self.num_steps, self.num_samples = pipeline, num_steps, num_samples
+        self.solver = get_solver(solver).name
 
     def predict(self, sample: Z3DSample, *, scale: float, seed: int) -> MethodOutput:
         src, tgt = sample.sources, sample.targets
@@ -140,6 +145,7 @@ class Z3DMethod:
             num_steps=self.num_steps,
             num_samples=self.num_samples,
             seed=seed,
+            solver=self.solver,
         )
         samples = pred.depth_samples if self.num_samples > 1 else None
         return MethodOutput(depth=pred.depth, samples=samples)
@@ -151,9 +157,16 @@ class DepthDiffusionMethod:
     name, is_oracle = DD, False
 
     def __init__(
-        self, model: DepthDiffusionModel, *, num_steps: int = 50, num_samples: int = 1, bf16: bool = True
+        self,
+        model: DepthDiffusionModel,
+        *,
+        num_steps: int = 50,
+        num_samples: int = 1,
+        bf16: bool = True,
+        solver: Solver = "euler",
     ) -> None:
         self.model, self.num_steps, self.num_samples, self.bf16 = model.eval(), num_steps, num_samples, bf16
+        self.solver = get_solver(solver).name
 
     def predict(self, sample: Z3DSample, *, scale: float, seed: int) -> MethodOutput:
         src, tgt = sample.sources, sample.targets
@@ -169,6 +182,7 @@ class DepthDiffusionMethod:
                     scale=torch.tensor([scale], device=device),
                     num_steps=self.num_steps,
                     generator=gen,
+                    solver=self.solver,
                 )
             draws.append(out.depth.float().cpu()[0])  # [S_tgt, H, W]
         samples = torch.stack(draws)  # [N, S_tgt, H, W]
@@ -178,7 +192,7 @@ class DepthDiffusionMethod:
 class LVSMMethod:
     """LVSM renders the target RGB; the 3DFM predicts its depth."""
 
-    name, is_oracle = LVSM, False
+    name, is_oracle, solver = LVSM, False, None
 
     def __init__(self, model: LVSMPlus3DFM) -> None:
         self.model = model.eval()
@@ -201,7 +215,7 @@ class LVSMMethod:
 class ReprojectionMethod:
     """The 3DFM's source depth reprojected into the targets with the given cameras."""
 
-    name, is_oracle = REPROJECTION, False
+    name, is_oracle, solver = REPROJECTION, False, None
 
     def __init__(self, backbone: nn.Module, *, bf16: bool = True) -> None:
         self.backbone, self.bf16 = backbone.eval(), bf16
@@ -220,7 +234,7 @@ class ReprojectionMethod:
 class OracleMethod:
     """The 3DFM on the real target images (with the sources): an upper bound, not a method."""
 
-    name, is_oracle = ORACLE, True
+    name, is_oracle, solver = ORACLE, True, None
 
     def __init__(self, backbone: nn.Module, *, bf16: bool = True) -> None:
         self.backbone, self.bf16 = backbone.eval(), bf16

@@ -65,6 +65,7 @@ from z3d.eval.metrics.pointcloud import PointCloudConfig, evaluate_pointcloud
 from z3d.eval.records import PredictionRecord, save_record
 from z3d.model import source_depth_scale
 from z3d.utils.io import atomic_path
+from z3d.utils.timing import timed
 
 log = logging.getLogger(__name__)
 
@@ -194,7 +195,9 @@ def _selected(dataset: SceneDataset, config: EvalConfig) -> list[int]:
 def _plan_samples(plan: list[tuple[str, SceneDataset, list[int]]]) -> Iterator[tuple[str, Z3DSample]]:
     for bucket, dataset, indices in plan:
         for index in indices:
-            yield bucket, dataset[index]
+            with timed("data"):
+                sample = dataset[index]
+            yield bucket, sample
 
 
 def _plan_size(plan: list[tuple[str, SceneDataset, list[int]]]) -> int:
@@ -429,14 +432,17 @@ def _run_sample(methods, sample, sid, bucket, *, config, pseudo_gt, handle, done
     scale = float(source_depth_scale(src0.depth[None], src0.valid[None])[0])
     gt = _ground_truth(sample, config, pseudo_gt, scale)
     tgt = sample.targets
-    seen = target_pixels_seen(sample)  # [S_tgt, H, W]
+    with timed("metrics"):
+        seen = target_pixels_seen(sample)  # [S_tgt, H, W]
     seed = sample_seed(config.seed, sid)
     new_rows, outputs = [], {}
     for method in methods:
-        output = method.predict(sample, scale=scale, seed=seed)
-        metrics, aligned, scales = score_prediction(
-            output.depth, gt[0], gt[1], tgt.K, tgt.cam_from_world, config=config, seen=seen
-        )
+        with timed(f"predict/{method.name}"):
+            output = method.predict(sample, scale=scale, seed=seed)
+        with timed("metrics"):
+            metrics, aligned, scales = score_prediction(
+                output.depth, gt[0], gt[1], tgt.K, tgt.cam_from_world, config=config, seen=seen
+            )
         if output.observed is not None:
             metrics[HOLE_FRACTION] = float((~output.observed & gt[1]).sum() / gt[1].sum().clamp_min(1))
         outputs[method.name] = (output, aligned, scales)
@@ -454,11 +460,13 @@ def _run_sample(methods, sample, sid, bucket, *, config, pseudo_gt, handle, done
             "source_idx": list(sample.meta["source_idx"]),
             "target_idx": list(sample.meta["target_idx"]),
             "seed": seed,
+            "solver": getattr(method, "solver", None),  # a sampler's ODE solver (Z3D, DD), else None
             **metrics,
         }
         _append(handle, row)
         done.add((sid, method.name))
         new_rows.append(row)
     if record_path is not None:
-        save_record(record_path, _record(sample, sid, bucket, gt, outputs))
+        with timed("records"):
+            save_record(record_path, _record(sample, sid, bucket, gt, outputs))
     return new_rows
