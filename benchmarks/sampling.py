@@ -3,8 +3,11 @@
 For a tiny config and a VGGT-1B-shaped config (width 2048, 37x37 patch grid, 4 source taps)
 with reduced depth, prints the sampling time per target view with the cache (source
 keys/values projected once per sample) and without it (projected in every step), in fp32
-and bf16 autocast, the achieved GFLOP/s from an analytic FLOP count of the forward pass, and
-the dense-matmul GFLOP/s of the same dtype measured in the same run (what the machine can do).
+and (where the device has fast bf16, or when asked) bf16 autocast, the achieved GFLOP/s from
+an analytic FLOP count of the forward pass, and the dense-matmul GFLOP/s of the same dtype
+measured in the same run (what the machine can do). It prints the CPU model and its
+matmul-relevant flags; on a CPU without AMX-BF16 / AVX512-BF16 bf16 is emulated (several
+times slower than fp32), so ``--dtypes auto`` (the default) leaves it out there.
 
 On a CPU the VGGT-shaped case has 1 block and runs 2 steps; its 50-step and full-depth
 (12-block) numbers are extrapolations from the measured per-step time, labelled as such. On
@@ -13,7 +16,7 @@ Cached and uncached runs are interleaved and the fastest of a few is kept (one r
 the CPU VGGT case); on a shared machine compare the achieved GFLOP/s with the matmul
 GFLOP/s measured between the same runs.
 
-    python benchmarks/sampling.py                  # CPU: tiny + VGGT-shaped 1 block, fp32 + bf16
+    python benchmarks/sampling.py                  # CPU: tiny + VGGT-shaped 1 block, fp32 (+ bf16 if fast)
     python benchmarks/sampling.py --device cuda    # GPU: full depth, 50 steps, flash attention in bf16
     python benchmarks/sampling.py --cases tiny --dtypes fp32 --json out.json
 """
@@ -24,14 +27,18 @@ import argparse
 import contextlib
 import dataclasses
 import json
+import platform
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
+from torch.nn import functional as F
 
 from z3d.diffusion.dit import DiT, DiTConfig, dit_tiny, dit_vggt_1b
 from z3d.diffusion.sampling import sample_tokens
 from z3d.diffusion.schedules import FlowMatchingConfig
+from z3d.utils.runtime import bf16_supported, cpu_flags
 
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 
@@ -109,22 +116,52 @@ def _autocast(device: torch.device, dtype: torch.dtype):
     return torch.autocast(device.type, dtype=dtype)
 
 
+MIN_MATMUL_ROUNDS = 3
+
+
 def dense_matmul_gflops(
-    dtype: torch.dtype, device: torch.device, *, size: int, seconds: float = 1.0
+    dtype: torch.dtype,
+    device: torch.device,
+    *,
+    size: int,
+    seconds: float = 1.0,
+    min_rounds: int = MIN_MATMUL_ROUNDS,
 ) -> float:
-    """GFLOP/s of a square ``size x size`` matmul in ``dtype``: the machine's practical peak."""
+    """GFLOP/s of a square ``size x size`` ``F.linear`` in ``dtype``: the machine's practical peak.
+
+    ``F.linear`` is the kernel every ``nn.Linear`` of the denoiser runs (on a CPU, oneDNN for
+    bf16); a bare ``a @ b`` in bf16 takes a reference kernel on CPUs without native bf16 that
+    is ~10x slower still, which is how this probe once reported 0 GFLOP/s. The timed loop runs
+    at least ``min_rounds`` rounds and at least ``seconds`` (``perf_counter``), so one slow or
+    descheduled round never decides the rate, and the result is never 0.
+    """
     a = torch.randn(size, size, device=device).to(dtype)
-    b = torch.randn(size, size, device=device).to(dtype)
-    for _ in range(2):
-        a @ b
+    weight = torch.randn(size, size, device=device).to(dtype)
+    F.linear(a, weight)  # warm-up: kernel selection, allocator
     _sync(device)
     reps, start = 0, time.perf_counter()
-    while reps == 0 or time.perf_counter() - start < seconds:  # at least one round, even if descheduled
+    while reps < min_rounds or time.perf_counter() - start < seconds:
         for _ in range(10 if device.type == "cuda" else 1):  # keep a GPU queue busy between syncs
-            a @ b
+            F.linear(a, weight)
             reps += 1
         _sync(device)
-    return 2 * size**3 * reps / (time.perf_counter() - start) / 1e9
+    elapsed = max(time.perf_counter() - start, 1e-9)
+    return 2 * size**3 * reps / elapsed / 1e9
+
+
+MATMUL_FLAGS = ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
+
+
+def cpu_description() -> tuple[str, dict[str, bool]]:
+    """The CPU model and whether it has each matmul-relevant flag (from ``/proc/cpuinfo``)."""
+    model = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    flags = cpu_flags()
+    return model, {flag: flag in flags for flag in MATMUL_FLAGS}
 
 
 def _problem(case: Case, device: torch.device) -> dict:
@@ -285,8 +322,8 @@ def print_rows(rows: list[dict]) -> None:
     for r in rows:
         print(
             f"{r['case']:<34} {r['dtype']:<5} {'on' if r['cache'] else 'off':<5} {r['steps_run']:>5} "
-            f"{r['per_step_s']:>8.3f} {r['gflop_per_step']:>10.1f} {r['achieved_gflops']:>8.0f} "
-            f"{r['matmul_gflops']:>8.0f} {100 * r['achieved_gflops'] / r['matmul_gflops']:>5.0f}% "
+            f"{r['per_step_s']:>8.3f} {r['gflop_per_step']:>10.1f} {r['achieved_gflops']:>8.1f} "
+            f"{r['matmul_gflops']:>8.1f} {100 * r['achieved_gflops'] / r['matmul_gflops']:>5.0f}% "
             f"{r['s_per_target_view_measured']:>11.2f} {r['s_per_target_view_50_steps']:>10.2f} "
             f"{r['s_per_target_view_50_steps_full_depth']:>9.1f}"
         )
@@ -301,11 +338,26 @@ def print_rows(rows: list[dict]) -> None:
             )
 
 
+def _resolve_dtypes(text: str, device: torch.device) -> list[str]:
+    """``auto``: fp32, plus bf16 where it is fast; else the listed dtypes, checked."""
+    if text.strip() == "auto":
+        return ["fp32", "bf16"] if bf16_supported(device) else ["fp32"]
+    dtypes = [d.strip() for d in text.split(",") if d.strip()]
+    unknown = sorted(set(dtypes) - set(DTYPES))
+    if unknown or not dtypes:
+        raise SystemExit(f"--dtypes: unknown {unknown or text!r}; choose from auto or {sorted(DTYPES)}")
+    return dtypes
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     parser.add_argument("--cases", default=None, help="comma list of: tiny, vggt1b, vggt1b_2to4")
-    parser.add_argument("--dtypes", default="fp32,bf16", help="comma list of: fp32, bf16")
+    parser.add_argument(
+        "--dtypes",
+        default="auto",
+        help="comma list of fp32, bf16; auto: fp32, plus bf16 where it is fast (AMX / AVX512-BF16, CUDA)",
+    )
     parser.add_argument("--vggt-depth", type=int, default=None, help="VGGT-shaped blocks (1 CPU, 12 GPU)")
     parser.add_argument(
         "--vggt-steps", type=int, default=None, help="steps run (default: 2 on CPU, 50 on GPU)"
@@ -327,10 +379,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         if not torch.cuda.is_available():
             raise SystemExit("--device cuda: no CUDA device is available")
         torch.backends.cuda.matmul.allow_tf32 = False  # fp32 means fp32 here
-    dtypes = [d.strip() for d in args.dtypes.split(",") if d.strip()]
-    unknown = sorted(set(dtypes) - set(DTYPES))
-    if unknown:
-        raise SystemExit(f"--dtypes: unknown {unknown}; choose from {sorted(DTYPES)}")
+    dtypes = _resolve_dtypes(args.dtypes, device)
     cases = default_cases(device, vggt_depth=args.vggt_depth, vggt_steps=args.vggt_steps)
     if args.tiny_steps:
         cases["tiny"] = dataclasses.replace(cases["tiny"], num_steps=args.tiny_steps)
@@ -339,23 +388,37 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if sorted(set(names) - set(cases)):
         raise SystemExit(f"--cases: unknown {sorted(set(names) - set(cases))}; choose from {sorted(cases)}")
     size = args.matmul_size or (8192 if device.type == "cuda" else 2048)
-    device_name = (
-        torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU x{torch.get_num_threads()}"
-    )
+    if device.type == "cuda":
+        device_name, flags = torch.cuda.get_device_name(device), {}
+    else:
+        model, flags = cpu_description()
+        device_name = f"{model} x{torch.get_num_threads()} threads"
     print(f"device: {device_name}, torch {torch.__version__}")
+    if flags:
+        print("cpu flags: " + ", ".join(f"{k} {'yes' if v else 'no'}" for k, v in flags.items()))
+    fast_bf16 = bf16_supported(device)
+    print(
+        f"bf16 fast here (precision='auto' picks it): {'yes' if fast_bf16 else 'no, fp32 is the fast dtype'}"
+    )
+    if "bf16" in dtypes and not fast_bf16:
+        print(
+            "note: bf16 was asked for on a device without native bf16 matmuls; it is emulated and slow here"
+        )
     rows = []
     for name in names:
         rows += run_case(cases[name], dtypes, device, matmul_size=size, matmul_seconds=args.matmul_seconds)
     print()
     print_rows(rows)
     print(
-        f"\nmatmul: dense {size}x{size} matmul GFLOP/s of the same dtype, measured between the case's runs."
+        f"\nmatmul: dense {size}x{size} F.linear GFLOP/s of the same dtype (the denoiser's kernel), measured"
+        " between the case's runs, >= 3 rounds and >= --matmul-seconds; %peak = GFLOP/s / matmul."
         "\ns/view(run): measured for the steps run; s/view@50: precompute + 50 x measured per-step time;"
         "\n@50,full: the same scaled by the analytic FLOPs of the full-depth model (an extrapolation)."
     )
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"device": device_name, "torch": torch.__version__, "rows": rows}, f, indent=2)
+            payload = {"device": device_name, "cpu_flags": flags, "torch": torch.__version__, "rows": rows}
+            json.dump(payload, f, indent=2)
     return rows
 
 

@@ -61,3 +61,24 @@ def test_benchmark_runs(bench, capsys) -> None:
         assert row["per_step_s"] > 0 and row["achieved_gflops"] > 0 and row["matmul_gflops"] > 0
     assert rows[0]["gflop_per_step"] < rows[1]["gflop_per_step"]  # the cache removes the K/V work
     assert "cache speed-up" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_matmul_probe_never_returns_zero(bench, dtype) -> None:
+    # bf16 on a CPU without native bf16 was once timed with a kernel ~100x slower than the
+    # model's and printed as 0 GFLOP/s: the probe must always report a positive, finite rate.
+    for size, seconds in ((8, 0.0), (256, 0.05)):
+        rate = bench.dense_matmul_gflops(dtype, torch.device("cpu"), size=size, seconds=seconds)
+        assert 0 < rate < float("inf")
+
+
+def test_auto_dtypes_follow_bf16_support(bench, monkeypatch) -> None:
+    monkeypatch.setattr(bench, "bf16_supported", lambda device: False)
+    assert bench._resolve_dtypes("auto", torch.device("cpu")) == ["fp32"]
+    monkeypatch.setattr(bench, "bf16_supported", lambda device: True)
+    assert bench._resolve_dtypes("auto", torch.device("cpu")) == ["fp32", "bf16"]
+    assert bench._resolve_dtypes("bf16", torch.device("cpu")) == ["bf16"]  # asked for: run (with a note)
+    with pytest.raises(SystemExit, match="fp16"):
+        bench._resolve_dtypes("fp16", torch.device("cpu"))
+    model, flags = bench.cpu_description()
+    assert model and set(flags) == set(bench.MATMUL_FLAGS)

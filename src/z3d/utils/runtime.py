@@ -35,8 +35,14 @@ def setup_runtime(config: RuntimeConfig) -> None:
         torch.use_deterministic_algorithms(True, warn_only=True)
 
 
+# CPU features that make bf16 matmuls faster than fp32 (oneDNN's native bf16 paths). AVX2 and
+# plain AVX-512F only convert bf16 to fp32 around fp32 FMAs: bf16 is then several times slower
+# than fp32, so "auto" must not pick it there.
+FAST_BF16_CPU_FLAGS = frozenset({"amx_bf16", "avx512_bf16"})
+
+
 @lru_cache(maxsize=1)
-def _cpu_flags() -> frozenset[str]:
+def _read_cpu_flags() -> frozenset[str]:
     try:
         text = Path("/proc/cpuinfo").read_text()
     except OSError:
@@ -47,11 +53,21 @@ def _cpu_flags() -> frozenset[str]:
     return frozenset()
 
 
+def cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags (``/proc/cpuinfo``; empty where it cannot be read)."""
+    return _read_cpu_flags()
+
+
 def bf16_supported(device: torch.device | str) -> bool:
-    """Whether bf16 matmuls are fast on ``device`` (CUDA with bf16, or a CPU with AMX / AVX512-BF16)."""
+    """Whether bf16 matmuls are faster than fp32 on ``device``: what ``precision="auto"`` picks.
+
+    CUDA: a device with bf16 support. CPU: only with AMX-BF16 or AVX512-BF16
+    (:data:`FAST_BF16_CPU_FLAGS`); on AVX2 (and AVX-512F without BF16) oneDNN emulates bf16
+    and fp32 is the faster dtype. Other devices: False.
+    """
     device = torch.device(device)
     if device.type == "cuda":
         return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
     if device.type == "cpu":
-        return bool({"amx_bf16", "avx512_bf16"} & _cpu_flags())
+        return bool(FAST_BF16_CPU_FLAGS & cpu_flags()) and torch.backends.mkldnn.is_available()
     return False
