@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import sys
 import time
 from pathlib import Path
 
@@ -80,12 +81,14 @@ def run_protocol(args, protocol: str) -> list[dict]:
     config = EvalConfig(protocol=protocol, split=args.split, max_per_scene=1, max_per_bucket=per_bucket)
     samples = [sample for _, sample in iter_samples(args.data, config)][: args.num_sequences]
     budgets = sorted(args.nfe)
-    settings = [(s, b) for s in args.solvers for b in budgets]
+    # One run per distinct (solver, steps): Heun's budgets 1 and 2 are both 1 step.
+    settings = list({(s, steps_for_nfe(s, b)): (s, b) for s in args.solvers for b in budgets}.values())
     ref_setting = ("euler", budgets[-1])
     settings.sort(key=lambda sb: sb != ref_setting)  # the reference first: the others compare to it
     sums: dict[tuple[str, int], dict] = {}
     seconds: dict[tuple[str, int], float] = {}
-    for sample in samples:
+    for index, sample in enumerate(samples):
+        print(f"  {protocol}: sequence {index + 1}/{len(samples)}", file=sys.stderr, flush=True)
         sid = sample_id(sample.meta)
         src, tgt = sample.sources, sample.targets
         scale = float(source_depth_scale(src.depth[None], src.valid[None])[0])
@@ -178,7 +181,14 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
     parser.add_argument("--out", default=None, help="write <out>.json and <out>.md")
     parser.add_argument("--plot", default=None, help="write the plot (PNG) here")
+    parser.add_argument(
+        "--from-json", default=None, help="comma list of earlier --out JSONs: only merge, tabulate and plot"
+    )
     args = parser.parse_args(argv)
+    if args.from_json:
+        rows = [r for path in args.from_json.split(",") for r in json.loads(Path(path).read_text())["rows"]]
+        _write(rows, args, seconds=None)
+        return rows
     args.protocols = [p.strip() for p in args.protocols.split(",") if p.strip()]
     args.solvers = [s.strip() for s in args.solvers.split(",") if s.strip()]
     args.nfe = [int(n) for n in args.nfe.split(",") if n.strip()]
@@ -193,17 +203,20 @@ def main(argv: list[str] | None = None) -> list[dict]:
         rows += run_protocol(args, protocol)
     elapsed = time.perf_counter() - start
     print(f"\n{elapsed:.0f} s in all")
+    _write(rows, args, seconds=elapsed)
+    return rows
+
+
+def _write(rows: list[dict], args, *, seconds: float | None) -> None:
     if args.out:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
         meta = {k: v for k, v in vars(args).items() if k not in ("out", "plot")}
-        out.with_suffix(".json").write_text(
-            json.dumps({"args": meta, "seconds": elapsed, "rows": rows}, indent=2)
-        )
+        payload = {"args": meta, "seconds": seconds, "rows": rows}
+        out.with_suffix(".json").write_text(json.dumps(payload, indent=2))
         out.with_suffix(".md").write_text(HEADER + "\n" + "\n".join(_format_row(r) for r in rows) + "\n")
     if args.plot:
         plot(rows, Path(args.plot))
-    return rows
 
 
 if __name__ == "__main__":

@@ -35,6 +35,12 @@ def rotate_half(x: torch.Tensor) -> torch.Tensor:
 class RotaryEmbedding2D(nn.Module):
     """Applies VGGT's 2D RoPE to ``[B, heads, N, head_dim]`` queries or keys.
 
+    The cos/sin tables depend only on ``(head_dim, max position, device, dtype)`` and are
+    kept between calls (they were rebuilt for q and for k in every block of every sampling
+    step). Both halves are rotated in one pass: ``x·cos + swap(x)·sin±``, where ``swap``
+    exchanges the two quarters of each half and the rotate-half sign is folded into the sin
+    table, which is elementwise the same arithmetic as rotating each half on its own.
+
     Args:
         base: base frequency (100 in VGGT).
     """
@@ -42,6 +48,7 @@ class RotaryEmbedding2D(nn.Module):
     def __init__(self, base: float = 100.0):
         super().__init__()
         self.base = float(base)
+        self._table_cache: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
 
     def _tables(self, half_dim: int, max_pos: int, device, dtype) -> tuple[torch.Tensor, torch.Tensor]:
         inv_freq = 1.0 / (self.base ** (torch.arange(0, half_dim, 2, device=device).float() / half_dim))
@@ -50,20 +57,28 @@ class RotaryEmbedding2D(nn.Module):
         angles = torch.cat([angles, angles], dim=-1).to(dtype)  # [max_pos, half_dim]
         return angles.cos(), angles.sin()
 
-    def _rotate_1d(
-        self, x: torch.Tensor, pos: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor
-    ) -> torch.Tensor:
-        cos_p = nn.functional.embedding(pos, cos)[:, None]  # [B, 1, N, half_dim]
-        sin_p = nn.functional.embedding(pos, sin)[:, None]
-        return x * cos_p + rotate_half(x) * sin_p
+    def _signed_tables(self, half_dim: int, max_pos: int, device, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        """``cos`` and ``sin`` with rotate-half's minus on the first quarter, cached."""
+        key = (half_dim, max_pos, torch.device(device), dtype, torch.is_inference_mode_enabled())
+        tables = self._table_cache.get(key)
+        if tables is None:
+            cos, sin = self._tables(half_dim, max_pos, device, dtype)
+            quarter = half_dim // 2
+            sin = torch.cat([-sin[:, :quarter], sin[:, quarter:]], dim=-1)  # [max_pos, half_dim]
+            tables = self._table_cache[key] = (cos, sin)
+        return tables
 
     def forward(self, x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
         """Rotate ``x`` [B, heads, N, head_dim] by positions ``pos`` [B, N, 2] (row, col)."""
         if x.shape[-1] % 4 != 0:
             raise ValueError(f"RoPE2D: head_dim must be divisible by 4, got {x.shape[-1]}")
         half = x.shape[-1] // 2
-        cos, sin = self._tables(half, int(pos.max()) + 1, x.device, x.dtype)
-        rows, cols = x[..., :half], x[..., half:]
-        rows = self._rotate_1d(rows, pos[..., 0], cos, sin)
-        cols = self._rotate_1d(cols, pos[..., 1], cos, sin)
-        return torch.cat([rows, cols], dim=-1)
+        cos, sin = self._signed_tables(half, int(pos.max()) + 1, x.device, x.dtype)
+        embed = nn.functional.embedding
+        cos_p = torch.cat([embed(pos[..., 0], cos), embed(pos[..., 1], cos)], dim=-1)[
+            :, None
+        ]  # [B, 1, N, hd]
+        sin_p = torch.cat([embed(pos[..., 0], sin), embed(pos[..., 1], sin)], dim=-1)[:, None]
+        q = half // 2
+        swapped = torch.cat([x[..., q:half], x[..., :q], x[..., half + q :], x[..., half : half + q]], dim=-1)
+        return x * cos_p + swapped * sin_p
