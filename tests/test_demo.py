@@ -17,7 +17,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 def test_run_demo_writes_everything(eval_bundle, eval_world, tmp_path):
     config = DemoConfig(
         bundle=str(eval_bundle), scenes=str(eval_world), max_per_scene=1, max_scenes_records=1,
-        num_steps=2, num_samples=2,
+        num_steps=2, num_samples=2, z3d_num_steps=2,
     )  # fmt: skip
     result = run_demo(tmp_path, config=config)
     assert set(result.tables) == {"1to1", "2to4"}
@@ -53,16 +53,17 @@ def test_cli_eval_and_demo(eval_bundle, eval_world, tmp_path):
     result = runner.invoke(
         app, ["demo", "--bundle", str(eval_bundle), "--scenes", str(eval_world), "--out", str(tmp_path / "d"),
               "--num-steps", "1", "--samples", "2", "--max-per-scene", "1", "--protocols", "1to1",
-              "--solver", "unipc"],
+              "--solver", "heun", "--z3d-steps", "1"],
     )  # fmt: skip
     assert result.exit_code == 0, result.output
     assert "1to1 on the demo scenes" in result.output and "qualitative.png" in result.output
     rows = [json.loads(line) for line in (tmp_path / "d" / "1to1" / "samples.jsonl").read_text().splitlines()]
     assert {r["method"]: r["solver"] for r in rows} == {
-        "Z3D": "unipc", "DD": "unipc", "LVSM+3DFM": None, "Reprojection": None, "3DFM oracle": None
+        "Z3D": "unipc", "DD": "heun", "LVSM+3DFM": None, "Reprojection": None, "3DFM oracle": None
     }  # fmt: skip
     timings = json.loads((tmp_path / "d" / "timings.json").read_text())
-    assert timings["total_s"] > 0 and timings["solver"] == "unipc"
+    assert timings["total_s"] > 0 and timings["config"]["z3d_solver"] == "unipc"
+    assert timings["stages_s"]["z3d/sampling"] > 0 and timings["stages_s"]["figures"] > 0
 
 
 def test_cli_eval_records_the_solver(eval_bundle, eval_world, tmp_path):

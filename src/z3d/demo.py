@@ -37,10 +37,15 @@ class DemoConfig:
         protocols: settings to run.
         max_per_scene: sequences per scene and overlap bucket.
         max_scenes_records: records (figures / exports) kept per bucket.
-        num_steps: solver steps of Z3D and DD.
+        num_steps: solver steps of DD (and of Z3D when ``z3d_num_steps`` is None).
         num_samples: Z3D samples per target (their spread is the uncertainty map).
         seed: noise seed.
-        solver: the ODE solver of Z3D and DD (:data:`z3d.diffusion.sampling.SOLVERS`).
+        solver: the ODE solver of DD (and of Z3D when ``z3d_solver`` is None),
+            a name of :data:`z3d.diffusion.sampling.SOLVERS`.
+        z3d_num_steps: Z3D's steps. Default 8 UniPC steps: on the held-out rooms they match
+            50 Euler steps in AbsRel, δ<1.25, gradient W1 and sample diversity
+            (``docs/sampling.md``), while DD loses AbsRel at 8 steps and keeps 50.
+        z3d_solver: Z3D's solver.
     """
 
     bundle: str = "toy"
@@ -52,6 +57,8 @@ class DemoConfig:
     num_samples: int = 4
     seed: int = 0
     solver: str = "euler"
+    z3d_num_steps: int | None = 8
+    z3d_solver: str | None = "unipc"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -123,7 +130,7 @@ def _timings(times: StageTimes, total: float, config: DemoConfig) -> dict:
     """Seconds per stage; ``predict/<method>`` includes the ``z3d/*`` stages inside Z3D's call."""
     stages = {k: round(v, 3) for k, v in sorted(times.seconds.items())}
     return {"total_s": round(total, 3), "stages_s": stages, "calls": dict(sorted(times.calls.items())),
-            "config": asdict(config), "solver": config.solver}  # fmt: skip
+            "config": asdict(config)}  # fmt: skip
 
 
 def _run_protocol(out, protocol, scenes, bundle_root, config, loaded, tables, progress) -> list[Path]:
@@ -137,7 +144,7 @@ def _run_protocol(out, protocol, scenes, bundle_root, config, loaded, tables, pr
         if sources not in loaded:  # protocols sharing the same models load them once
             loaded[sources] = build_methods(
                 sources, num_steps=config.num_steps, num_samples=1, z3d_samples=config.num_samples,
-                solver=config.solver,
+                solver=config.solver, z3d_steps=config.z3d_num_steps, z3d_solver=config.z3d_solver,
             )  # fmt: skip
     methods, backbone = loaded[sources]
     eval_config = EvalConfig(

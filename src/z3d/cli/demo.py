@@ -16,11 +16,17 @@ def demo(
     max_per_scene: int = typer.Option(
         1, "--max-per-scene", min=1, help="sequences per scene and overlap bucket"
     ),
-    num_steps: int = typer.Option(50, "--num-steps", min=1, help="solver steps of Z3D and DD"),
+    num_steps: int = typer.Option(
+        50, "--num-steps", min=1, help="solver steps of DD (and Z3D without --z3d-steps)"
+    ),
+    z3d_steps: int | None = typer.Option(
+        8, "--z3d-steps", min=1, help="Z3D's solver steps (8 UniPC steps match 50 Euler: docs/sampling.md)"
+    ),
+    z3d_solver: str | None = typer.Option("unipc", "--z3d-solver", help="Z3D's solver (default: unipc)"),
     solver: str = typer.Option(
         "euler",
         "--solver",
-        help="ODE solver of Z3D and DD: euler | heun | unipc (heun: 2 evaluations per step)",
+        help="ODE solver of DD (and Z3D without --z3d-solver): euler | heun | unipc (heun: 2 evaluations/step)",
     ),
     samples: int = typer.Option(4, "--samples", min=1, help="Z3D samples per target (uncertainty map)"),
     protocols: str = typer.Option("1to1,2to4", "--protocols", help="comma list of 1to1, 2to4"),
@@ -42,6 +48,7 @@ def demo(
     config = DemoConfig(
         bundle=bundle, scenes=None if scenes is None else str(scenes), protocols=names,
         max_per_scene=max_per_scene, num_steps=num_steps, num_samples=samples, solver=solver,
+        z3d_num_steps=z3d_steps, z3d_solver=z3d_solver,
     )  # fmt: skip
     console = Console()
     start = time.perf_counter()

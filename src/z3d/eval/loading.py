@@ -82,12 +82,15 @@ def build_methods(
     z3d_samples: int | None = None,
     device: str = "cpu",
     solver: str = "euler",
+    z3d_steps: int | None = None,
+    z3d_solver: str | None = None,
 ) -> tuple[list[EvalMethod], nn.Module]:
     """Load the requested methods (sharing one backbone); returns them and the backbone.
 
     ``num_samples`` are averaged per target by Z3D and DD; ``z3d_samples`` overrides Z3D's
     (the demo draws several for its uncertainty map and one for DD). Z3D and DD sample with
-    ``num_steps`` steps of ``solver`` (:data:`z3d.diffusion.sampling.SOLVERS`).
+    ``num_steps`` steps of ``solver`` (:data:`z3d.diffusion.sampling.SOLVERS`);
+    ``z3d_steps`` / ``z3d_solver`` override Z3D's (the demo's few-step Z3D beside a 50-step DD).
 
     Raises:
         ValueError: an unknown method name, or a requested method whose model is missing.
@@ -97,7 +100,8 @@ def build_methods(
     from z3d.baselines.lvsm import LVSMPlus3DFM, load_lvsm
     from z3d.pipeline import Z3DPipeline
 
-    get_solver(solver)  # an unknown solver fails before any model is loaded
+    for name in (solver, z3d_solver or solver):
+        get_solver(name)  # an unknown solver fails before any model is loaded
     unknown = [n for n in names if n not in METHOD_NAMES]
     if unknown:
         raise ValueError(f"methods: unknown {unknown} (known: {', '.join(METHOD_NAMES)})")
@@ -114,7 +118,11 @@ def build_methods(
         if name == Z3D:
             pipeline = Z3DPipeline.from_pretrained(sources.z3d, device=device, backbone=backbone)
             z3d_n = num_samples if z3d_samples is None else z3d_samples
-            methods.append(Z3DMethod(pipeline, num_steps=num_steps, num_samples=z3d_n, solver=solver))
+            methods.append(
+                Z3DMethod(
+                    pipeline, num_steps=z3d_steps or num_steps, num_samples=z3d_n, solver=z3d_solver or solver
+                )
+            )
         elif name == DD:
             model = load_depth_diffusion(sources.dd, backbone=backbone, device=device)
             methods.append(
