@@ -112,7 +112,10 @@ def predict(
     ),
     out: Path = typer.Option(..., "--out", help="output directory (written atomically)"),
     num_samples: int = typer.Option(1, "--num-samples", min=1, help="samples; > 1 also writes uncertainty"),
-    steps: int = typer.Option(50, "--steps", min=1, help="Euler steps"),
+    steps: int = typer.Option(50, "--steps", min=1, help="solver steps"),
+    solver: str = typer.Option(
+        "euler", "--solver", help="ODE solver: euler | heun | unipc (heun: 2 evaluations per step)"
+    ),
     seed: int = typer.Option(0, "--seed", help="noise seed (target i's noise depends on it and i only)"),
     metric_scale: float | None = typer.Option(
         None, "--metric-scale", help="source 0's median depth in your units"
@@ -146,9 +149,11 @@ def predict(
 
     from z3d.backbones.checkpoint import load_pretrained
     from z3d.cli.targets import print_summary, write_outputs
+    from z3d.diffusion.sampling import get_solver
     from z3d.pipeline import Z3DPipeline
     from z3d.utils.io import atomic_dir
 
+    get_solver(solver)  # an unknown name fails before any model loads
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     backbone = load_pretrained(backbone_dir, device="cpu")
     pipe = Z3DPipeline.from_pretrained(model_dir, device=device, mixed_precision=precision, backbone=backbone)  # type: ignore[arg-type]
@@ -166,6 +171,7 @@ def predict(
             num_steps=steps,
             num_samples=num_samples,
             seed=seed,
+            solver=solver,
             target_names=target_set.names,
             progress=lambda done, total: bar.update(task, completed=done, total=total),
             fov_tolerance=None if math.isinf(fov_tolerance) else fov_tolerance,
