@@ -10,8 +10,8 @@
 #
 # STEP: features_1to1 z3d_s1 z3d_s2 dd_s1 dd_s2 lvsm (default: all, in that order); features_2to4
 # caches the 2->4 samples too, for longer stage-2 runs (--features, as in z3d_s1).
-# The camera-conditioning runs (docs/models.md): features_1to1, z3d_ablation (three 400-step arms:
-# rays_prior, pose12, rays), features_2to4_1600, z3d_rays_s1, z3d_rays_s2.
+# The camera-conditioning runs (docs/models.md): features_1to1, z3d_ablation (four 400-step arms:
+# rays_prior, pose12, rays, rays_warp), features_2to4_1600, z3d_rays_s1, z3d_rays_s2, z3d_warp_s1.
 # BF16=1 encodes the caches under bf16 autocast (only where the CPU has AMX; fp32 elsewhere).
 # Re-runnable: a finished run (OUT/model/config.json) is skipped, a begun one (a non-empty OUT)
 # resumes from its last checkpoint (from step 0 when it has none: `z3d train` refuses a non-empty
@@ -88,7 +88,7 @@ step_dd_s2() {
 # 0.99 (a 400-step run needs a short average), one arm per DiTConfig.camera_conditioning.
 step_z3d_ablation() {
   local c
-  for c in rays_prior pose12 rays; do
+  for c in rays_prior pose12 rays rays_warp; do
     train "$R/abl_$c" z3d train z3d --config toy --stage 1 --backbone "$BB" --data "$D" \
       --features "$C/toy_1to1_train" --out "$R/abl_$c" --threads 1 \
       --set data.val_features="$C/toy_1to1_test" --set train.seed=0 --set train.steps=400 \
@@ -108,6 +108,13 @@ step_z3d_rays_s1() {
     --features "$C/toy_1to1_train" --out "$R/ship_s1" --threads 1 \
     --set data.val_features="$C/toy_1to1_test" --set train.seed=0 --set train.steps=1400 \
     --set train.val_every=700 --set train.ckpt_every=100 --set model.dit.camera_conditioning=rays_prior
+}
+# The ablation's winner trained long (to be followed by stage 2 and shipped when it wins).
+step_z3d_warp_s1() {
+  train "$R/warp_s1" z3d train z3d --config toy --stage 1 --backbone "$BB" --data "$D" \
+    --features "$C/toy_1to1_train" --out "$R/warp_s1" --threads 1 \
+    --set data.val_features="$C/toy_1to1_test" --set train.seed=0 --set train.steps=3000 \
+    --set train.val_every=1000 --set train.ckpt_every=100 --set model.dit.camera_conditioning=rays_warp
 }
 step_z3d_rays_s2() {
   train "$R/ship_s2" z3d train z3d --config toy --stage 2 --backbone "$BB" --data "$D" \
