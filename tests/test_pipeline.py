@@ -22,12 +22,15 @@ class _RandomFovPipeline(Z3DPipeline):
         return super().__call__(*args, **{"fov_tolerance": None, **kwargs})
 
 
-def tiny_pipeline(seed: int = 0) -> Z3DPipeline:
+def tiny_pipeline(seed: int = 0, *, camera_conditioning: str = "pose12") -> Z3DPipeline:
     """A random tiny Z3D whose denoiser is perturbed off its zero init (so poses matter)."""
+    import dataclasses
+
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
     backbone = VGGT(vggt_toy_config(embed_dim=32, depth=4, num_heads=2, img_size=56))
-    model = Z3DModel(Z3DConfig(backbone_arch="vggt_toy", dit=dit_tiny(64, depth=1, num_heads=2)), backbone)
+    dit = dataclasses.replace(dit_tiny(64, depth=1, num_heads=2), camera_conditioning=camera_conditioning)
+    model = Z3DModel(Z3DConfig(backbone_arch="vggt_toy", dit=dit), backbone)
     with torch.no_grad():
         for p in model.denoiser.parameters():
             p.add_(0.05 * torch.randn(p.shape, generator=gen))

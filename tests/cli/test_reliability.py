@@ -456,8 +456,7 @@ def test_8_ray_conditioned_models_accept_any_field_of_view(pipe_images):
     from test_pipeline import tiny_pipeline
     from z3d.pipeline import Z3DPipeline
 
-    pipe = tiny_pipeline(seed=1)
-    object.__setattr__(pipe.model.config.dit, "camera_conditioning", "plucker")  # as the lead's option will
+    pipe = tiny_pipeline(seed=1, camera_conditioning="rays")  # per-token rays carry the target K
     K = _K(1).clone()
     K[:, 0, 0] = K[:, 1, 1] = 5.0
     Z3DPipeline.__call__(pipe, pipe_images, targets_cam_from_world=_poses(1), targets_K=K, num_steps=1)

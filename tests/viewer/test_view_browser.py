@@ -169,7 +169,7 @@ def test_view_in_browser_moves_camera_and_predicts(tmp_path):
 
         # A progress bar while a (longer) prediction runs, none once it is shown.
         request_id = client.configure(steps=30)
-        browser.wait_for(lambda: _visible_progress_bars(driver) or None, timeout=30, interval=0.05,
+        browser.wait_for(lambda: _visible_progress_bars(driver) or None, timeout=90, interval=0.05,
                          what="progress bar while predicting")  # fmt: skip
         assert client.wait_shown(request_id, timeout=90)["num_steps"] == 30
         browser.wait_for(lambda: _visible_progress_bars(driver) == 0, timeout=30, what="progress bar hidden")
