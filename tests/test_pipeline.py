@@ -238,18 +238,9 @@ def test_raises(pipe, image_paths, tmp_path):
 
 @pytest.mark.parametrize("conditioning", ["pose12", "rays", "rays_prior", "rays_warp"])
 def test_target_intrinsics_reach_the_depth_only_with_ray_conditionings(conditioning: str) -> None:
-    """The paper's pose12 ignores a target's K; rays (and the prior) carry it."""
-    import dataclasses
-
+    """The paper's pose12 ignores a target's K; rays (and the prior, the warped tokens) carry it."""
+    pipe = tiny_pipeline(camera_conditioning=conditioning)
     gen = torch.Generator().manual_seed(0)
-    torch.manual_seed(0)
-    backbone = VGGT(vggt_toy_config(embed_dim=32, depth=4, num_heads=2, img_size=56))
-    dit = dataclasses.replace(dit_tiny(64, depth=1, num_heads=2), camera_conditioning=conditioning)
-    model = Z3DModel(Z3DConfig(backbone_arch="vggt_toy", dit=dit), backbone)
-    with torch.no_grad():
-        for p in model.denoiser.parameters():
-            p.add_(0.05 * torch.randn(p.shape, generator=gen))
-    pipe = Z3DPipeline(model, preprocess=PreprocessConfig(target_size=56), mixed_precision="no")
     images = torch.rand(2, 3, 56, 56, generator=gen)
     cams = _cameras(3)
     depths = []
