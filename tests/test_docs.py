@@ -260,7 +260,7 @@ def test_readme_is_a_front_door():
     text = (ROOT / "README.md").read_text(encoding="utf-8")
     assert len(text.splitlines()) <= README_MAX_LINES
     for command in (
-        'python3 -m pip install torch==2.13.0 && python3 -m pip install -e ".[train,viz,test,data]"',
+        'python3 -m pip install torch==2.13.0 && python3 -m pip install -e ".[train,viz,viewer,test,data]"',
         "z3d demo",
         "python3 -m pytest -q",
     ):
