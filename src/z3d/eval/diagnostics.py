@@ -91,6 +91,7 @@ def _predict(pipeline: Z3DPipeline, sample: Z3DSample, *, seed: int, num_steps: 
         src.images, targets_cam_from_world=tgt.cam_from_world, targets_K=tgt.K,
         source_cam_from_world=src.cam_from_world, metric_scale=scale,
         num_steps=num_steps, num_samples=num_samples, seed=seed,
+        fov_tolerance=None,  # the dataset's own cameras are measured, never refused (as z3d eval)
     )  # fmt: skip
 
 

@@ -1,0 +1,87 @@
+"""Z3D diagnostics (z3d analyze z3d): identity probe, fit, σ bands, steps, std vs error."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from z3d.cli.main import app
+from z3d.eval.diagnostics import (
+    DiagnosticsConfig,
+    diagnostics_markdown,
+    identity_sample,
+    run_diagnostics,
+    spearman,
+)
+from z3d.eval.runner import EvalConfig, iter_samples
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from test_pipeline import tiny_pipeline  # noqa: E402
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+SMALL = dict(samples=2, steps=(1, 2), num_steps=2, uncertainty_samples=2, train_split="test")
+
+
+def test_identity_sample_targets_source_zero(eval_world):
+    _, sample = next(iter(iter_samples(eval_world, EvalConfig(protocol="2to4", max_per_scene=1))))
+    probe = identity_sample(sample)
+    assert probe.targets.images.shape[0] == 1
+    for name in ("images", "depth", "K", "cam_from_world"):
+        assert torch.equal(getattr(probe.targets, name)[0], getattr(sample.sources, name)[0])
+
+
+def test_spearman():
+    x = np.arange(10.0)
+    assert spearman(x, x**3) == pytest.approx(1.0)
+    assert spearman(x, -x) == pytest.approx(-1.0)
+    assert math.isnan(spearman(x, np.ones(10)))  # a constant side has no rank order
+
+
+@pytest.mark.parametrize("conditioning", ["pose12", "rays_warp"])
+def test_report_measures_everything(eval_world, conditioning):
+    pipe = tiny_pipeline(camera_conditioning=conditioning)
+    report = run_diagnostics(pipe, eval_world, DiagnosticsConfig(**SMALL))
+    assert report["config"]["conditioning"] == conditioning and len(report["sample_ids"]) == 2
+    idn = report["identity"]
+    assert idn["samples"] == 2 and idn["z3d_abs_rel"] > 0 and idn["oracle_abs_rel"] > 0
+    assert idn["ratio"] == pytest.approx(idn["z3d_abs_rel"] / idn["oracle_abs_rel"])
+    assert report["fit"]["train_samples"] == report["fit"]["held_out_samples"] == 2
+    assert [r["steps"] for r in report["steps"]] == [1, 2]
+    assert all(r["abs_rel"] > 0 for r in report["steps"])
+    bands = report["sigma_bands"]
+    assert len(bands) == 5 and all(np.isfinite(b["velocity_mse"]) and b["velocity_mse"] > 0 for b in bands)
+    rho = report["uncertainty"]["spearman_std_error"]
+    assert rho is None or -1.0 <= rho <= 1.0
+    table = diagnostics_markdown(report)
+    assert "identity probe" in table and "| 2 |" in table and "[0.8, 1.0)" in table
+
+
+def test_config_errors():
+    with pytest.raises(ValueError, match="uncertainty_samples"):
+        DiagnosticsConfig(uncertainty_samples=1)
+    with pytest.raises(ValueError, match="sigma_bands"):
+        DiagnosticsConfig(sigma_bands=(0.0, 0.5, 0.4))
+
+
+def test_cli_writes_and_refuses_to_overwrite(eval_world, tmp_path):
+    pipe = tiny_pipeline()
+    model = pipe.save_pretrained(tmp_path / "model")
+    out = tmp_path / "diag"
+    args = ["analyze", "z3d", "--checkpoint", str(model), "--data", str(eval_world), "--out", str(out),
+            "--samples", "1", "--steps", "1", "--num-steps", "1", "--train-split", "test"]  # fmt: skip
+    first = CliRunner().invoke(app, args)
+    assert first.exit_code == 0, first.output
+    report = json.loads((out / "z3d_diagnostics.json").read_text())
+    assert report["config"]["checkpoint"] == str(model) and (out / "z3d_diagnostics.md").is_file()
+    before = (out / "z3d_diagnostics.json").read_bytes()
+    again = CliRunner().invoke(app, args)
+    assert again.exit_code == 2 and "--overwrite" in again.output
+    assert (out / "z3d_diagnostics.json").read_bytes() == before
