@@ -172,7 +172,9 @@ class ViewerApp:
             self.submit(self._gizmo_cam_from_world(), released_at=time.perf_counter())
 
     def _gizmo_cam_from_world(self) -> np.ndarray:
-        return cam_from_world_from_viser(np.asarray(self.gizmo.wxyz), np.asarray(self.gizmo.position))
+        wxyz = np.asarray(self.gizmo.wxyz, dtype=np.float64)
+        wxyz = wxyz / max(float(np.linalg.norm(wxyz)), 1e-12)  # a unit quaternion: a rotation
+        return cam_from_world_from_viser(wxyz, np.asarray(self.gizmo.position))
 
     def _place_gizmo(self, cam_from_world: np.ndarray, K: np.ndarray | None) -> None:
         wxyz, position = viser_from_cam_from_world(cam_from_world)
@@ -274,9 +276,21 @@ class ViewerApp:
         return request.request_id
 
     def move_camera(self, cam_from_world: np.ndarray, *, K: np.ndarray | None = None) -> int:
-        """Move the virtual camera (server side, as a script would) and predict there."""
+        """Move the virtual camera (server side, as a script would) and predict there.
+
+        A pose that is not a rigid transform is still submitted (its request reports the error)
+        but never placed on the gizmo, so a later request (a snap, a setting) reads a valid pose.
+        """
+        from z3d.geometry import validate_cam_from_world
+
         released_at = time.perf_counter()
-        self._place_gizmo(np.asarray(cam_from_world, dtype=np.float64), K)
+        T = np.asarray(cam_from_world, dtype=np.float64)
+        try:
+            validate_cam_from_world(T)
+        except ValueError:
+            pass  # the worker's pipeline call reports it, naming the field
+        else:
+            self._place_gizmo(T, K)
         return self.submit(cam_from_world, K=K, released_at=released_at)
 
     def configure(
