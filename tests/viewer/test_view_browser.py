@@ -168,15 +168,16 @@ def test_view_in_browser_moves_camera_and_predicts(tmp_path):
         assert client.wait_shown(client.snap(0), timeout=90)["gt_camera"] == "view 001"
 
         # A progress bar while a (longer) prediction runs, none once it is shown.
-        request_id = client.configure(steps=30)
+        # (50 steps x 16 samples: seconds long, so the page shows the bar even on a loaded machine)
+        request_id = client.configure(steps=50, samples=16)
         browser.wait_for(lambda: _visible_progress_bars(driver) or None, timeout=90, interval=0.05,
                          what="progress bar while predicting")  # fmt: skip
-        assert client.wait_shown(request_id, timeout=90)["num_steps"] == 30
+        assert client.wait_shown(request_id, timeout=120)["num_steps"] == 50
         browser.wait_for(lambda: _visible_progress_bars(driver) == 0, timeout=30, what="progress bar hidden")
 
         # The method switch: the baselines at the same camera.
         for method in ("Reprojection", "DD"):
-            shown = client.wait_shown(client.configure(method=method, steps=steps), timeout=90)
+            shown = client.wait_shown(client.configure(method=method, steps=steps, samples=2), timeout=90)
             assert shown["method"] == method and shown["gt_camera"] == "view 001"
     finally:
         if driver is not None:
