@@ -457,21 +457,14 @@ def claim_run_dir(
             without a ``run.json`` (an unknown run); ``overwrite`` removes the runner's own
             outputs (``RUN_OUTPUTS``) and starts over.
     """
-    import shutil
-
-    from z3d.utils.io import read_json_object, write_json_atomic
+    from z3d.utils.io import read_json_object, remove_outputs, write_json_atomic
 
     out = Path(out)
     path = out / RUN_NAME
     if overwrite and check_only:
         return
     if overwrite:
-        for name in RUN_OUTPUTS:
-            target = out / name
-            if target.is_dir():
-                shutil.rmtree(target)
-            elif target.exists():
-                target.unlink()
+        remove_outputs(out, RUN_OUTPUTS)
     if path.is_file():
         saved = read_json_object(path)
         diff = _differences(saved, identity)

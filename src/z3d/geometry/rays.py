@@ -108,6 +108,17 @@ def zbuffer_splat(uv: torch.Tensor, z: torch.Tensor, H: int, W: int) -> torch.Te
     return torch.where(torch.isfinite(out), out, torch.zeros_like(out)).reshape(H, W)
 
 
+def _in_reference_frame(cam_from_world: torch.Tensor, ref: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """``cam_from_ref`` with translations times ``scale`` (the normalised frame of source 0).
+
+    Shapes:
+        cam_from_world [B, S, 4, 4], ref [B, 1, 4, 4], scale [B] -> [B, S, 4, 4] float64.
+    """
+    out = relative_pose(cam_from_world.double(), ref.double())  # cam <- ref
+    out[..., :3, 3] *= scale.double()[:, None, None]
+    return out
+
+
 def reprojected_depth(
     source_depth: torch.Tensor,
     K_src: torch.Tensor,
@@ -129,11 +140,9 @@ def reprojected_depth(
     """
     B, S_src, H, W = source_depth.shape
     S_tgt = cam_from_world_tgt.shape[1]
-    scale = translation_scale.double()
-    src_in_ref = relative_pose(cam_from_world_src.double(), cam_from_world_src.double()[:, :1])  # src <- ref
-    tgt_in_ref = relative_pose(cam_from_world_tgt.double(), cam_from_world_src.double()[:, :1])  # tgt <- ref
-    src_in_ref[..., :3, 3] *= scale[:, None, None]
-    tgt_in_ref[..., :3, 3] *= scale[:, None, None]
+    ref = cam_from_world_src[:, :1]
+    src_in_ref = _in_reference_frame(cam_from_world_src, ref, translation_scale)  # src <- ref
+    tgt_in_ref = _in_reference_frame(cam_from_world_tgt, ref, translation_scale)  # tgt <- ref
     depth = source_depth.double()  # [B, S_src, H, W]
     out = torch.zeros(B, S_tgt, H, W, dtype=torch.float64, device=source_depth.device)
     for b in range(B):
@@ -233,12 +242,9 @@ def warp_source_indices(
     x = (uv[None, None, :, 0] - Kt[..., 0:1, 2]) / Kt[..., 0:1, 0] * z  # [B, S_tgt, P]
     y = (uv[None, None, :, 1] - Kt[..., 1:2, 2]) / Kt[..., 1:2, 1] * z
     p_tgt = torch.stack([x, y, z], dim=-1)  # [B, S_tgt, P, 3] in the target camera (normalised units)
-    scale = translation_scale.double()[:, None, None]
-    ref = cam_from_world_src.double()[:, :1]  # [B, 1, 4, 4]
-    tgt_in_ref = relative_pose(cam_from_world_tgt.double(), ref)  # tgt <- ref
-    src_in_ref = relative_pose(cam_from_world_src.double(), ref)  # src <- ref
-    tgt_in_ref[..., :3, 3] *= scale
-    src_in_ref[..., :3, 3] *= scale
+    ref = cam_from_world_src[:, :1]  # [B, 1, 4, 4]
+    tgt_in_ref = _in_reference_frame(cam_from_world_tgt, ref, translation_scale)  # tgt <- ref
+    src_in_ref = _in_reference_frame(cam_from_world_src, ref, translation_scale)  # src <- ref
     ref_from_tgt = torch.linalg.inv(tgt_in_ref)  # [B, S_tgt, 4, 4]
     p_ref = p_tgt @ ref_from_tgt[..., :3, :3].transpose(-1, -2) + ref_from_tgt[..., None, :3, 3]
     index = torch.zeros(B, S_tgt, P, dtype=torch.long, device=depth_tgt.device)

@@ -158,9 +158,7 @@ def claim_run_dir(out_dir: str | Path, *, resume: bool, overwrite: bool) -> None
     Raises:
         ValueError: naming the directory and what it holds.
     """
-    import shutil
-
-    from z3d.utils.io import is_nonempty
+    from z3d.utils.io import is_nonempty, remove_outputs
 
     out_dir = Path(out_dir)
     if int(os.environ.get("RANK", "0")) != 0:
@@ -178,12 +176,7 @@ def claim_run_dir(out_dir: str | Path, *, resume: bool, overwrite: bool) -> None
             f"--out: {out_dir} is not empty (holds {shown}); pass --resume to continue its run, "
             "--overwrite to start over, or another --out"
         )
-    for name in RUN_OUTPUTS:
-        target = out_dir / name
-        if target.is_dir():
-            shutil.rmtree(target)
-        elif target.exists():
-            target.unlink()
+    remove_outputs(out_dir, RUN_OUTPUTS)
 
 
 def list_checkpoints(out_dir: str | Path) -> list[Path]:

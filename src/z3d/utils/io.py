@@ -130,6 +130,16 @@ def resolve_model_dir(path: str | os.PathLike) -> Path:
     return path
 
 
+def remove_outputs(root: str | os.PathLike, names) -> None:
+    """Delete the files or folders ``root / name`` for each of ``names`` that exists (a run's own outputs)."""
+    for name in names:
+        target = Path(root) / name
+        if target.is_dir():
+            shutil.rmtree(target)
+        elif target.exists():
+            target.unlink()
+
+
 def is_nonempty(path: str | os.PathLike) -> bool:
     """Whether ``path`` exists and is a file or a directory with at least one entry."""
     path = Path(path)
