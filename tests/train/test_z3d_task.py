@@ -389,3 +389,52 @@ def test_train_command_wiring(toy, tmp_path):
     assert (tmp_path / "run" / "model" / "model.safetensors").is_file()
     bad = CliRunner().invoke(app, [*args, "--set", "train.nope=1"])
     assert bad.exit_code != 0 and "train.nope" in bad.output
+
+
+# -- the decoded-depth loss and several caches --------------------------------------------------
+def test_decoded_depth_loss_is_zero_at_the_true_tokens_and_reaches_the_denoiser(toy):
+    from z3d.train.z3d_task import decoded_depth_loss
+
+    task = Z3DTask(_config(toy), device="cpu")
+    model = task.build_model().z3d
+    item = FeatureCache(toy["cache"])[0]
+    tokens = item.target_tokens[None]  # [1, S_tgt, P, C]
+    taps = [t[None] for t in item.source_taps]
+    exact = model.standardizer.normalize(tokens).clone().requires_grad_(True)
+    zero = decoded_depth_loss(model, exact, tokens, grid=item.grid, sources=taps)
+    assert float(zero.detach()) < 1e-6
+    off = (exact.detach() + 3.0 * torch.randn_like(exact)).requires_grad_(True)
+    loss = decoded_depth_loss(model, off, tokens, grid=item.grid, sources=taps)
+    assert float(loss.detach()) > 100 * max(float(zero.detach()), 1e-7)
+    loss.backward()
+    assert off.grad is not None and float(off.grad.abs().sum()) > 0
+
+
+def test_depth_loss_weight_adds_the_decoded_depth_term(toy, tmp_path):
+    plain = run_z3d_training(_config(toy, steps=2), out_dir=tmp_path / "plain", cpu=True)
+    config = replace(_config(toy, steps=2), depth_loss_weight=1.0)
+    with_depth = run_z3d_training(config, out_dir=tmp_path / "depth", cpu=True)
+    # same init, batch, σ and noise at step 1: the total is the velocity MSE plus a positive term
+    assert _losses(with_depth.history)[0] > _losses(plain.history)[0] + 1e-4
+    with pytest.raises(ValueError, match="depth_loss_weight"):
+        replace(config, depth_loss_weight=-1.0)
+
+
+def test_extra_feature_caches_are_appended_in_order(toy, tmp_path):
+    from z3d.train.features import FeatureCaches
+
+    one = FeatureCache(toy["cache"])
+    both = FeatureCaches([one, FeatureCache(toy["cache"])])
+    assert len(both) == 2 * len(one) and both.grid == one.grid
+    torch.testing.assert_close(both[len(one) + 3].target_tokens, one[3].target_tokens)
+    with pytest.raises(IndexError):
+        both[len(both)]
+    config = _config(toy, steps=1)
+    config = replace(config, data=replace(config.data, extra_features=(str(toy["cache"]),)))
+    assert len(Z3DTask(config, device="cpu").train_dataset()) == 2 * len(one)
+    assert (
+        len(run_z3d_training(config, out_dir=tmp_path / "run", cpu=True).history) == 1
+    )  # calibrates, trains
+    alone = replace(config, data=replace(config.data, features=None))
+    with pytest.raises(ValueError, match="extra_features"):
+        Z3DTask(alone, device="cpu").train_dataset()

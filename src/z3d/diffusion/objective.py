@@ -7,7 +7,13 @@ from collections.abc import Sequence
 import torch
 
 from z3d.diffusion.dit import DiT
-from z3d.diffusion.schedules import FlowMatchingConfig, add_noise, sample_training_sigmas, velocity_target
+from z3d.diffusion.schedules import (
+    FlowMatchingConfig,
+    add_noise,
+    sample_training_sigmas,
+    velocity_target,
+    x0_from_velocity,
+)
 
 
 def flow_matching_loss(
@@ -21,7 +27,8 @@ def flow_matching_loss(
     flow: FlowMatchingConfig,
     target_geometry: torch.Tensor | None = None,
     source_geometry: torch.Tensor | None = None,
-) -> torch.Tensor:
+    return_x0: bool = False,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Velocity MSE of one batch, the objective of Z3D and of the Depth Diffusion baseline.
 
     One generator per sample draws its σ then its noise, so the noise does not depend on
@@ -36,9 +43,11 @@ def flow_matching_loss(
         generators: one RNG per sample.
         flow: schedule settings.
         target_geometry, source_geometry: per-token camera features (see :class:`DiT`).
+        return_x0: also return the clean estimate ``x0 = x_σ − σ·v`` the prediction implies
+            (with gradients) and the σ of every sample, for a loss on the decoded signal.
 
     Returns:
-        The scalar mean squared velocity error (float32).
+        The scalar mean squared velocity error (float32); with ``return_x0``, ``(loss, x0_hat, sigma)``.
 
     Shapes:
         x0 ``[B, S_tgt, P, C]``, sources ``L x [B, S_src, P_src, C_tap]``, pose12 ``[B, S_tgt, 12]``.
@@ -56,4 +65,7 @@ def flow_matching_loss(
         x_t, sigma, pose12, grid=grid, sources=sources,
         target_geometry=target_geometry, source_geometry=source_geometry,
     )  # fmt: skip
-    return torch.mean((velocity.float() - velocity_target(x0, noise)) ** 2)
+    loss = torch.mean((velocity.float() - velocity_target(x0, noise)) ** 2)
+    if not return_x0:
+        return loss
+    return loss, x0_from_velocity(x_t, velocity.float(), sigma), sigma  # x0_hat [B, S, P, C], sigma [B]

@@ -26,7 +26,9 @@ Format-1 caches still load; their samples carry no intrinsics or source depth.
 
 from __future__ import annotations
 
+import bisect
 import contextlib
+import itertools
 import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -360,6 +362,74 @@ class FeatureCache(Dataset):
             K_tgt=get("K_tgt") if has_geometry else None,
             source_depth=get("source_depth").float() if has_geometry else None,
         )
+
+    def target_tokens(self, indices: Sequence[int]) -> list[torch.Tensor]:
+        """Target tokens of ``indices`` (the standardiser's calibration set)."""
+        return [self[i].target_tokens for i in indices]
+
+
+class FeatureCaches(Dataset):
+    """Several feature caches of the same kind as one dataset, in the order given.
+
+    Every cache must hold the same sample shape (grid, taps, sources and targets, token
+    width) from the same backbone; item ``i`` of the union is item ``i - offset`` of the
+    cache it falls in, so positions (and the per-item generators) stay deterministic.
+
+    Args:
+        caches: the member caches (at least one).
+
+    Raises:
+        ValueError: no cache, or caches that differ in any of the fields above (naming both).
+    """
+
+    def __init__(self, caches: Sequence[FeatureCache]) -> None:
+        if not caches:
+            raise ValueError("FeatureCaches: need at least one feature cache")
+        first = caches[0]
+        for other in caches[1:]:
+            for key in ("grid", "tap_layers", "token_dim", "num_sources", "num_targets", "image_size"):
+                if first.index.get(key) != other.index.get(key):
+                    raise ValueError(
+                        f"{other.directory}: field {key!r} is {other.index.get(key)!r}, "
+                        f"{first.directory} has {first.index.get(key)!r}"
+                    )
+            if first.backbone_info.get("config") != other.backbone_info.get("config"):
+                raise ValueError(f"{other.directory}: written with another backbone than {first.directory}")
+        self.caches = list(caches)
+        self.index = first.index
+        self.offsets = [0, *itertools.accumulate(len(c) for c in self.caches)]
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        return self.caches[0].grid
+
+    @property
+    def num_sources(self) -> int:
+        return self.caches[0].num_sources
+
+    @property
+    def num_targets(self) -> int:
+        return self.caches[0].num_targets
+
+    @property
+    def token_dim(self) -> int:
+        return self.caches[0].token_dim
+
+    @property
+    def backbone_info(self) -> dict[str, Any]:
+        return self.caches[0].backbone_info
+
+    def __len__(self) -> int:
+        return self.offsets[-1]
+
+    def __repr__(self) -> str:
+        return f"FeatureCaches({[str(c.directory) for c in self.caches]!r})"
+
+    def __getitem__(self, i: int) -> CachedFeatures:
+        if not 0 <= i < len(self):
+            raise IndexError(f"index {i} out of range for {len(self)} cached samples")
+        k = bisect.bisect_right(self.offsets, i) - 1
+        return self.caches[k][i - self.offsets[k]]
 
     def target_tokens(self, indices: Sequence[int]) -> list[torch.Tensor]:
         """Target tokens of ``indices`` (the standardiser's calibration set)."""

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -30,9 +30,16 @@ import torch
 from torch import nn
 from torch.utils.data import Dataset
 
+from z3d.backbones.base import fill_taps
 from z3d.diffusion.dit import dit_tiny, dit_vggt_1b
 from z3d.model import Z3DConfig, Z3DModel, relative_pose12
-from z3d.train.features import CachedFeatures, FeatureCache, encode_features, source0_depth_scale
+from z3d.train.features import (
+    CachedFeatures,
+    FeatureCache,
+    FeatureCaches,
+    encode_features,
+    source0_depth_scale,
+)
 from z3d.train.frozen_backbone import FrozenBackboneTask, Outside, scene_dataset, val_scene_dataset
 from z3d.train.loop import TrainConfig, TrainResult, list_checkpoints, train, unwrap_model
 from z3d.train.optim import OptimConfig
@@ -60,6 +67,8 @@ class Z3DDataConfig:
         length: items per epoch (None: one per mined sequence).
         seed: seed of the per-item generators.
         features: a feature cache (``z3d features``) to train from instead of the backbone.
+        extra_features: further feature caches of the same kind (e.g. more rooms), appended
+            to ``features`` as one training set.
         val_features: a feature cache of the validation samples.
     """
 
@@ -74,6 +83,7 @@ class Z3DDataConfig:
     length: int | None = None
     seed: int = 0
     features: str | None = None
+    extra_features: tuple[str, ...] = ()
     val_features: str | None = None
 
 
@@ -92,6 +102,8 @@ class Z3DTrainConfig:
             per-device batch x processes x accumulation equals it (DECISIONS §8).
         calibration_samples: training samples whose target tokens set the standardiser.
         recalibrate_on_init: recalibrate instead of keeping ``init``'s statistics.
+        depth_loss_weight: weight of :func:`decoded_depth_loss` beside the velocity MSE
+            (0, the paper's objective: the velocity MSE alone).
     """
 
     stage: Literal[1, 2] = 1
@@ -103,8 +115,13 @@ class Z3DTrainConfig:
     effective_batch: int | None = None
     calibration_samples: int = 64
     recalibrate_on_init: bool = False
+    depth_loss_weight: float = 0.0
 
     def __post_init__(self) -> None:
+        if not self.depth_loss_weight >= 0:
+            raise ValueError(
+                f"Z3DTrainConfig.depth_loss_weight: must be >= 0, got {self.depth_loss_weight!r}"
+            )
         if self.stage not in (1, 2):
             raise ValueError(f"Z3DTrainConfig.stage: must be 1 or 2, got {self.stage!r}")
         if self.calibration_samples < 1:
@@ -219,17 +236,52 @@ class Z3DBatch:
     source_depth: torch.Tensor | None = None
 
 
+def decoded_depth_loss(
+    model: Z3DModel,
+    x0_hat: torch.Tensor,
+    x0_tokens: torch.Tensor,
+    *,
+    grid: tuple[int, int],
+    sources: Sequence[torch.Tensor],
+) -> torch.Tensor:
+    """Mean |log d̂ − log d| of the depths the frozen DPT head decodes from the estimated and the true tokens.
+
+    ``x0_hat`` is the clean estimate the velocity prediction implies (standardised, with
+    gradients); the reference is the head's depth of the true target tokens, what perfect
+    tokens would give, so the loss measures the tokens in the units the evaluation scores.
+    The gradient reaches the denoiser through the frozen head.
+
+    Shapes:
+        x0_hat [B, S_tgt, P, C] (standardised), x0_tokens [B, S_tgt, P, C] (raw), sources L x
+        [B, S_src, P, C] -> scalar.
+    """
+    target_tap, num_taps = model.backbone.target_tap, len(model.backbone.tap_layers)
+
+    def depth_of(tokens: torch.Tensor) -> torch.Tensor:
+        taps = fill_taps(
+            {target_tap: tokens}, num_taps=num_taps, fill=model.config.fill, source_taps=list(sources)
+        )  # fmt: skip
+        return model.backbone.decode_depth(taps, grid=grid).depth  # [B, S_tgt, H, W]
+
+    with torch.no_grad():
+        reference = depth_of(x0_tokens.float()).clamp(min=1e-6).log()
+    estimate = depth_of(model.standardizer.denormalize(x0_hat)).clamp(min=1e-6).log()
+    return torch.mean(torch.abs(estimate - reference))
+
+
 class Z3DTrainModule(nn.Module):
     """The trainable part of a :class:`Z3DModel` (denoiser + standardiser) with its flow loss.
 
     ``forward`` goes through this module so that DDP sees every training forward.
     """
 
-    def __init__(self, model: Z3DModel) -> None:
+    def __init__(self, model: Z3DModel, *, depth_loss_weight: float = 0.0) -> None:
         super().__init__()
         self.denoiser = model.denoiser
         self.standardizer = model.standardizer
         self._outside = Outside(model)
+        self.depth_loss_weight = float(depth_loss_weight)
+        self.last_terms: dict[str, torch.Tensor] = {}
 
     @property
     def z3d(self) -> Z3DModel:
@@ -254,11 +306,19 @@ class Z3DTrainModule(nn.Module):
             batch.depth_scale.to(device),
         )  # [B, S_tgt, 12]
         tgt_geo, src_geo = self._camera_geometry(batch, taps, grid)
-        return z3d.flow_loss(
+        with_depth = self.depth_loss_weight > 0
+        out = z3d.flow_loss(
             list(taps), tokens, pose12, grid=grid, generators=generators,
             target_geometry=None if tgt_geo is None else tgt_geo.to(device),
-            source_geometry=None if src_geo is None else src_geo.to(device),
+            source_geometry=None if src_geo is None else src_geo.to(device), return_x0=with_depth,
         )  # fmt: skip
+        if not with_depth:
+            self.last_terms = {"flow_mse": out.detach()}
+            return out
+        flow_mse, x0_hat, _ = out
+        depth_l1 = decoded_depth_loss(z3d, x0_hat, tokens, grid=grid, sources=taps)
+        self.last_terms = {"flow_mse": flow_mse.detach(), "depth_l1": depth_l1.detach()}
+        return flow_mse + self.depth_loss_weight * depth_l1
 
     def _camera_geometry(self, batch: Z3DBatch, taps, grid):
         """The per-token camera features of the run's conditioning (none for ``pose12``)."""
@@ -339,12 +399,18 @@ class Z3DTask(FrozenBackboneTask):
             load_z3d_weights(model, init_dir / WEIGHTS_NAME)
         if self._calibrate_enabled and (not has_init or cfg.recalibrate_on_init):
             self.calibrate(model)
-        return Z3DTrainModule(model)
+        return Z3DTrainModule(model, depth_loss_weight=cfg.depth_loss_weight)
 
     def train_dataset(self) -> Dataset:
         if self._train_set is None:
             d = self.config.data
-            self._train_set = self._feature_cache(d.features) if d.features else scene_dataset(d, d.split)
+            if d.extra_features and not d.features:
+                raise ValueError("data.extra_features: needs data.features (the first feature cache)")
+            if d.features and d.extra_features:
+                caches = [self._feature_cache(x) for x in (d.features, *d.extra_features)]
+                self._train_set = FeatureCaches(caches)
+            else:
+                self._train_set = self._feature_cache(d.features) if d.features else scene_dataset(d, d.split)
         return self._train_set
 
     def val_dataset(self) -> Dataset | None:
@@ -396,7 +462,7 @@ class Z3DTask(FrozenBackboneTask):
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         generators = [sample_generator(seed, p) for p in batch.positions]
         loss = model(batch, generators)
-        return loss, {"flow_mse": loss.detach()}
+        return loss, dict(unwrap_model(model).last_terms) or {"flow_mse": loss.detach()}
 
     def export(self, model: nn.Module, directory: Path) -> None:
         """Save the (EMA) weights as a :class:`~z3d.pipeline.Z3DPipeline` directory."""
@@ -430,7 +496,7 @@ class Z3DTask(FrozenBackboneTask):
         dataset = self.train_dataset()
         count = min(self.config.calibration_samples, len(dataset))  # type: ignore[arg-type]
         order = np.random.default_rng((self.config.train.seed, 7)).permutation(len(dataset))[:count]  # type: ignore[arg-type]
-        if isinstance(dataset, FeatureCache):
+        if isinstance(dataset, (FeatureCache, FeatureCaches)):
             model.standardizer.calibrate(dataset.target_tokens(order.tolist()))
             return
         device = self.device
