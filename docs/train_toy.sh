@@ -11,7 +11,9 @@
 # STEP: features_1to1 z3d_s1 z3d_s2 dd_s1 dd_s2 lvsm (default: all, in that order); features_2to4
 # caches the 2->4 samples too, for longer stage-2 runs (--features, as in z3d_s1).
 # The camera-conditioning runs (docs/models.md): features_1to1, z3d_ablation (four 400-step arms:
-# rays_prior, pose12, rays, rays_warp), features_2to4_1600, z3d_rays_s1, z3d_rays_s2, z3d_warp_s1.
+# rays_prior, pose12, rays, rays_warp), features_2to4_1600, z3d_rays_s1, z3d_rays_s2, z3d_warp_s1;
+# the objective's (decoded-depth loss): features_more_1to1, z3d_objective_ablation; the shipped
+# Z3D: features_1to1, features_2to4_1600, z3d_warp_s1, z3d_warp_s2.
 # BF16=1 encodes the caches under bf16 autocast (only where the CPU has AMX; fp32 elsewhere).
 # Re-runnable: a finished run (OUT/model/config.json) is skipped, a begun one (a non-empty OUT)
 # resumes from its last checkpoint (from step 0 when it has none: `z3d train` refuses a non-empty
@@ -96,7 +98,7 @@ step_z3d_ablation() {
       --set model.dit.camera_conditioning=$c
   done
 }
-# The shipped Z3D (rays_prior): 1400 stage-1 steps from the cache, then stage 2 from a cache of
+# rays_prior trained longer (docs/models.md): 1400 stage-1 steps from the cache, then stage 2 from a cache of
 # 1600 random 2->4 sequences (a full 2->4 cache would take ~45 min on 2 AVX2 cores).
 step_features_2to4_1600() {
   [[ -f $C/toy_2to4_train_1600/index.json ]] && { echo "skip cache 2to4 1600 (finished)"; return; }
@@ -109,7 +111,7 @@ step_z3d_rays_s1() {
     --set data.val_features="$C/toy_1to1_test" --set train.seed=0 --set train.steps=1400 \
     --set train.val_every=700 --set train.ckpt_every=100 --set model.dit.camera_conditioning=rays_prior
 }
-# The ablation's winner trained long (to be followed by stage 2 and shipped when it wins).
+# The ablation's winner trained long (stage 1 of the shipped Z3D).
 step_z3d_warp_s1() {
   train "$R/warp_s1" z3d train z3d --config toy --stage 1 --backbone "$BB" --data "$D" \
     --features "$C/toy_1to1_train" --out "$R/warp_s1" --threads 1 \
@@ -121,6 +123,39 @@ step_z3d_rays_s2() {
     --features "$C/toy_2to4_train_1600" --init "$R/ship_s1/model" --out "$R/ship_s2" --threads 1 \
     --set train.seed=0 --set train.steps=300 --set train.ckpt_every=100 \
     --set model.dit.camera_conditioning=rays_prior
+}
+
+# The training objective at equal compute (docs/models.md#the-decoded-depth-loss-at-equal-compute):
+# the rays_warp arm of z3d_ablation plus the decoded-depth loss at weights 1, 10 and 100, 8 blocks
+# (weight 1), and 400 more rooms (the backbone's seed-10000 rooms, D_MORE, cached as 9000 samples).
+abl_warp() { # NAME [--set ...]: a 400-step rays_warp arm as in z3d_ablation
+  local name=$1
+  shift
+  train "$R/$name" z3d train z3d --config toy --stage 1 --backbone "$BB" --data "$D" \
+    --features "$C/toy_1to1_train" --out "$R/$name" --threads 1 \
+    --set data.val_features="$C/toy_1to1_test" --set train.seed=0 --set train.steps=400 \
+    --set train.val_every=200 --set train.ckpt_every=100 --set train.ema_decay=0.99 \
+    --set model.dit.camera_conditioning=rays_warp "$@"
+}
+step_features_more_1to1() {
+  [[ -f $C/toy_more_1to1_train/index.json ]] && { echo "skip cache more 1to1 (finished)"; return; }
+  timed features_more_1to1 z3d features --backbone "$BB" --data "${D_MORE:-data/toy112_more}" --split train \
+    --setting 1to1 --length 9000 --out "$C/toy_more_1to1_train" ${BF16:+--bf16} --batch-size 16
+}
+step_z3d_objective_ablation() {
+  abl_warp abl_rays_warp_dl1 --set depth_loss_weight=1.0
+  abl_warp abl_rays_warp_dl10 --set depth_loss_weight=10.0
+  abl_warp abl_rays_warp_dl100 --set depth_loss_weight=100.0
+  abl_warp abl_rays_warp_dl1_d8 --set depth_loss_weight=1.0 --set model.dit.depth=8
+  abl_warp abl_rays_warp_more --set "data.extra_features=[\"$C/toy_more_1to1_train\"]"
+}
+# The shipped Z3D: z3d_warp_s1 (3000 rays_warp steps), then 600 stage-2 steps from the 1600-sample
+# 2->4 cache with the decoded-depth loss at weight 10.
+step_z3d_warp_s2() {
+  train "$R/warp_s2_dl10" z3d train z3d --config toy --stage 2 --backbone "$BB" --data "$D" \
+    --features "$C/toy_2to4_train_1600" --init "$R/warp_s1/model" --out "$R/warp_s2_dl10" --threads 1 \
+    --set train.seed=0 --set train.steps=600 --set train.ckpt_every=100 \
+    --set model.dit.camera_conditioning=rays_warp --set depth_loss_weight=10.0
 }
 
 # LVSM does not use the 3DFM (it renders RGB; the 3DFM reads its output at evaluation).

@@ -104,3 +104,14 @@ def test_defaults_are_relative_to_the_repository_root(env: dict[str, str], tmp_p
     cwd, _, args = call.partition(" ")
     assert Path(cwd) == SCRIPT.parents[1]
     assert "--data data/toy112" in args and "--backbone data/checkpoints/backbone_toy_v2" in args
+
+
+def test_shipped_z3d_steps_chain_stage1_into_stage2_with_the_depth_loss(env: dict[str, str]) -> None:
+    result, calls = _run(env, "z3d_warp_s1", "z3d_warp_s2", "z3d_objective_ablation")
+    assert result.returncode == 0, result.stderr
+    assert len(calls) == 2 + 5
+    s1, s2 = calls[0], calls[1]
+    assert "--stage 1" in s1 and "camera_conditioning=rays_warp" in s1 and "train.steps=3000" in s1
+    assert "--stage 2" in s2 and f"--init {env['R']}/warp_s1/model" in s2 and "depth_loss_weight=10.0" in s2
+    assert all("train.steps=400" in c and "camera_conditioning=rays_warp" in c for c in calls[2:])
+    assert any("extra_features" in c and "toy_more_1to1_train" in c for c in calls[2:])

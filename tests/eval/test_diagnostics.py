@@ -85,3 +85,15 @@ def test_cli_writes_and_refuses_to_overwrite(eval_world, tmp_path):
     again = CliRunner().invoke(app, args)
     assert again.exit_code == 2 and "--overwrite" in again.output
     assert (out / "z3d_diagnostics.json").read_bytes() == before
+
+
+def test_patch_border_ratio_sees_blocks_and_not_smooth_depth():
+    from z3d.eval.diagnostics import patch_border_ratio
+
+    v, u = torch.meshgrid(torch.arange(28.0), torch.arange(28.0), indexing="ij")
+    smooth = 1.0 + 0.01 * u + 0.02 * v  # a plane: the same steps everywhere
+    assert abs(patch_border_ratio(smooth, 14) - 1.0) < 0.05
+    blocks = smooth * torch.tensor([[1.0, 1.3], [0.8, 1.1]]).repeat_interleave(14, 0).repeat_interleave(14, 1)
+    assert patch_border_ratio(blocks, 14) > 5.0
+    with pytest.raises(ValueError, match="no patch border"):
+        patch_border_ratio(smooth[:5, :5], 14)

@@ -71,6 +71,28 @@ class DiagnosticsConfig:
             raise ValueError(f"sigma_bands: need increasing edges in [0, 1], got {edges}")
 
 
+def patch_border_ratio(depth: torch.Tensor, patch_size: int) -> float:
+    """How much a depth map jumps at patch borders: mean |Δ log d| across them over inside patches.
+
+    Neighbour differences (horizontal and vertical) are split by whether the pair straddles a
+    border of the ``patch_size`` grid; 1.0 means no patch structure, a blocky map (a model that
+    predicts each patch on its own) scores above 1, GT depth of the toy rooms about 0.9.
+
+    Shapes:
+        depth ``[..., H, W]`` (positive; non-positive pixels are clamped) -> scalar.
+    """
+    log_d = torch.log(depth.double().clamp(min=1e-6))
+    dx = (log_d[..., :, 1:] - log_d[..., :, :-1]).abs()  # [..., H, W-1]
+    dy = (log_d[..., 1:, :] - log_d[..., :-1, :]).abs()  # [..., H-1, W]
+    col_border = (torch.arange(dx.shape[-1]) % patch_size) == patch_size - 1
+    row_border = (torch.arange(dy.shape[-2]) % patch_size) == patch_size - 1
+    across = torch.cat([dx[..., col_border].flatten(), dy[..., row_border, :].flatten()])
+    inside = torch.cat([dx[..., ~col_border].flatten(), dy[..., ~row_border, :].flatten()])
+    if across.numel() == 0 or inside.numel() == 0:
+        raise ValueError(f"patch_border_ratio: a {tuple(depth.shape[-2:])} map has no patch border of size {patch_size}")
+    return float(across.mean() / inside.mean().clamp(min=1e-12))
+
+
 def _samples(root, config: DiagnosticsConfig, split: str) -> list[tuple[str, Z3DSample]]:
     """The first ``config.samples`` samples of ``split``, spread over scenes and buckets."""
     eval_cfg = replace(config.eval, protocol=config.protocol, split=split, max_per_scene=1)
