@@ -89,7 +89,9 @@ def patch_border_ratio(depth: torch.Tensor, patch_size: int) -> float:
     across = torch.cat([dx[..., col_border].flatten(), dy[..., row_border, :].flatten()])
     inside = torch.cat([dx[..., ~col_border].flatten(), dy[..., ~row_border, :].flatten()])
     if across.numel() == 0 or inside.numel() == 0:
-        raise ValueError(f"patch_border_ratio: a {tuple(depth.shape[-2:])} map has no patch border of size {patch_size}")
+        raise ValueError(
+            f"patch_border_ratio: a {tuple(depth.shape[-2:])} map has no patch border of size {patch_size}"
+        )
     return float(across.mean() / inside.mean().clamp(min=1e-12))
 
 
