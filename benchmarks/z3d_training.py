@@ -60,7 +60,7 @@ def matmul_gflops(n: int = 1024, k: int = 192, m: int = 768, *, min_time: float 
             return 2.0 * n * k * m * rounds / elapsed / 1e9
 
 
-def build(conditioning: str, batch_size: int, seed: int = 0):
+def build(conditioning: str, batch_size: int, seed: int = 0, depth_loss_weight: float = 0.0):
     """A random toy Z3D train module and one batch in both forms (images, cached tokens)."""
     from z3d.backbones.vggt import VGGT, vggt_toy_config
     from z3d.model import Z3DModel
@@ -90,7 +90,7 @@ def build(conditioning: str, batch_size: int, seed: int = 0):
     model.standardizer.calibrate([tokens])
     on_the_fly = Z3DBatch(**common, source_images=src, target_images=tgt)
     cached = Z3DBatch(**common, source_taps=taps, target_tokens=tokens, grid=grid, source_depth=depth)
-    return Z3DTrainModule(model), on_the_fly, cached
+    return Z3DTrainModule(model, depth_loss_weight=depth_loss_weight), on_the_fly, cached
 
 
 def step_fn(module, batch, *, compile_denoiser: bool = False):
@@ -126,7 +126,12 @@ def step_flops(module, batch) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--conditioning", default="rays_prior", choices=("pose12", "rays", "rays_prior"))
+    parser.add_argument(
+        "--conditioning", default="rays_prior", choices=("pose12", "rays", "rays_prior", "rays_warp")
+    )
+    parser.add_argument(
+        "--depth-loss-weight", type=float, default=0.0, help="the decoded-depth loss's weight"
+    )
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--rounds", type=int, default=6)
     parser.add_argument("--warmup", type=int, default=2)
@@ -136,14 +141,15 @@ def main() -> None:
 
     torch.set_num_threads(1)
     variants = {}
-    module, on_the_fly, cached = build(args.conditioning, args.batch_size)
+    setup = dict(depth_loss_weight=args.depth_loss_weight)
+    module, on_the_fly, cached = build(args.conditioning, args.batch_size, **setup)
     flops = step_flops(module, cached)
     variants["on_the_fly"] = (step_fn(module, on_the_fly), 1)
-    variants["cached"] = (step_fn(build(args.conditioning, args.batch_size)[0], cached), 1)
-    variants["cached_threads2"] = (step_fn(build(args.conditioning, args.batch_size)[0], cached), 2)
+    variants["cached"] = (step_fn(build(args.conditioning, args.batch_size, **setup)[0], cached), 1)
+    variants["cached_threads2"] = (step_fn(build(args.conditioning, args.batch_size, **setup)[0], cached), 2)
     if not args.no_compile:
         variants["cached_compile"] = (
-            step_fn(build(args.conditioning, args.batch_size)[0], cached, compile_denoiser=True),
+            step_fn(build(args.conditioning, args.batch_size, **setup)[0], cached, compile_denoiser=True),
             1,
         )
     times: dict[str, list[float]] = {name: [] for name in variants}
@@ -161,6 +167,7 @@ def main() -> None:
     base = sorted(times["on_the_fly"])[len(times["on_the_fly"]) // 2]
     report = {
         "cpu": cpu_info(), "conditioning": args.conditioning, "batch_size": args.batch_size,
+        "depth_loss_weight": args.depth_loss_weight,
         "matmul_fp32_gflops_1thread": matmul, "denoiser_step_gflop": flops / 1e9, "variants": {},
     }  # fmt: skip
     print(f"CPU: {report['cpu']['model']}  flags: {' '.join(report['cpu']['flags'])}")

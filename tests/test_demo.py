@@ -59,10 +59,10 @@ def test_cli_eval_and_demo(eval_bundle, eval_world, tmp_path):
     assert "1to1 on the demo scenes" in result.output and "qualitative.png" in result.output
     rows = [json.loads(line) for line in (tmp_path / "d" / "1to1" / "samples.jsonl").read_text().splitlines()]
     assert {r["method"]: r["solver"] for r in rows} == {
-        "Z3D": "unipc", "DD": "heun", "LVSM+3DFM": None, "Reprojection": None, "3DFM oracle": None
+        "Z3D": "euler", "DD": "heun", "LVSM+3DFM": None, "Reprojection": None, "3DFM oracle": None
     }  # fmt: skip
     timings = json.loads((tmp_path / "d" / "timings.json").read_text())
-    assert timings["total_s"] > 0 and timings["config"]["z3d_solver"] == "unipc"
+    assert timings["total_s"] > 0 and timings["config"]["z3d_solver"] == "euler"
     assert timings["stages_s"]["z3d/sampling"] > 0 and timings["stages_s"]["figures"] > 0
 
 

@@ -43,8 +43,8 @@ class DemoConfig:
         overwrite: start over in an ``out`` that holds another demo run (else a rerun resumes).
         solver: the ODE solver of DD (and of Z3D when ``z3d_solver`` is None),
             a name of :data:`z3d.diffusion.sampling.SOLVERS`.
-        z3d_num_steps: Z3D's steps. Default 8 UniPC steps: on the held-out rooms they match
-            50 Euler steps in AbsRel, δ<1.25, gradient W1 and sample diversity
+        z3d_num_steps: Z3D's steps. Default 4 Euler steps, the fewest that stay within 3 % of
+            50 Euler steps in AbsRel and gradient W1 on the held-out rooms, 1→1 and 2→4
             (``docs/sampling.md``), while DD loses AbsRel at 8 steps and keeps 50.
         z3d_solver: Z3D's solver.
     """
@@ -59,8 +59,8 @@ class DemoConfig:
     seed: int = 0
     overwrite: bool = False
     solver: str = "euler"
-    z3d_num_steps: int | None = 8
-    z3d_solver: str | None = "unipc"
+    z3d_num_steps: int | None = 4
+    z3d_solver: str | None = "euler"
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -147,8 +147,8 @@ def test_1_demo_passes_its_identity(monkeypatch, tmp_path):
     monkeypatch.setattr(runner, "evaluate", fake_evaluate)
     with pytest.raises(ValueError, match="stop"):
         run_demo(tmp_path, config=DemoConfig(protocols=("1to1",), num_steps=3, num_samples=2, seed=5))
-    assert seen["identity"]["num_steps"] == {"Z3D": 8, "others": 3}  # Z3D: the demo's 8 UniPC steps
-    assert seen["identity"]["solver"] == {"Z3D": "unipc", "others": "euler"}
+    assert seen["identity"]["num_steps"] == {"Z3D": 4, "others": 3}  # Z3D: the demo's 4 Euler steps
+    assert seen["identity"]["solver"] == {"Z3D": "euler", "others": "euler"}
     assert seen["identity"]["samples"]["Z3D"] == 2
     assert set(seen["identity"]["checkpoint"]) >= {"backbone", "z3d"} and seen["overwrite"] is False
 

@@ -25,9 +25,9 @@ def demo(
         50, "--num-steps", min=1, help="solver steps of DD (and Z3D without --z3d-steps)"
     ),
     z3d_steps: int | None = typer.Option(
-        8, "--z3d-steps", min=1, help="Z3D's solver steps (8 UniPC steps match 50 Euler: docs/sampling.md)"
+        4, "--z3d-steps", min=1, help="Z3D's solver steps (4 Euler steps match 50: docs/sampling.md)"
     ),
-    z3d_solver: str | None = typer.Option("unipc", "--z3d-solver", help="Z3D's solver (default: unipc)"),
+    z3d_solver: str | None = typer.Option("euler", "--z3d-solver", help="Z3D's solver (default: euler)"),
     solver: str = typer.Option(
         "euler",
         "--solver",

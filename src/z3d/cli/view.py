@@ -115,7 +115,7 @@ def view(
         4, "--samples", min=1, help="Z3D samples; their per-pixel std is the uncertainty"
     ),
     steps: int | None = typer.Option(
-        None, "--steps", min=1, help="Euler steps to start with (default: DEFAULT_NUM_STEPS, 10)"
+        None, "--steps", min=1, help="Euler steps to start with (default: DEFAULT_NUM_STEPS, 4)"
     ),
     seed: int = typer.Option(0, "--seed", help="noise seed (one camera, one prediction)"),
     sources: str | None = typer.Option(None, "--sources", help="source view indices of a scene, e.g. 0,6"),

@@ -35,8 +35,9 @@ __all__ = [
 ]
 
 # Euler steps the viewer starts with: few, for interactive latency on a CPU (the steps slider
-# goes up to MAX_NUM_STEPS). One named constant, so that the solver/steps study can move it.
-DEFAULT_NUM_STEPS = 10
+# goes up to MAX_NUM_STEPS). One named constant, so that the solver/steps study can move it:
+# 4 Euler steps are the fewest within 3 % of 50 on AbsRel and gradient W1 (docs/sampling.md).
+DEFAULT_NUM_STEPS = 4
 MAX_NUM_STEPS = 50
 _MAX_SOURCE_POINTS = 60_000
 
