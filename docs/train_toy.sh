@@ -13,7 +13,8 @@
 # The camera-conditioning runs (docs/models.md): features_1to1, z3d_ablation (four 400-step arms:
 # rays_prior, pose12, rays, rays_warp), features_2to4_1600, z3d_rays_s1, z3d_rays_s2, z3d_warp_s1;
 # the objective's (decoded-depth loss): features_more_1to1, z3d_objective_ablation; the shipped
-# Z3D: features_1to1, features_2to4_1600, z3d_warp_s1, z3d_warp_s2.
+# Z3D: features_1to1, features_2to4_1600, z3d_warp_s1, z3d_warp_s2; follow-ups: dd_s1_long,
+# dd_s2_long, z3d_warp_dl10_s1.
 # BF16=1 encodes the caches under bf16 autocast (only where the CPU has AMX; fp32 elsewhere).
 # Re-runnable: a finished run (OUT/model/config.json) is skipped, a begun one (a non-empty OUT)
 # resumes from its last checkpoint (from step 0 when it has none: `z3d train` refuses a non-empty
@@ -156,6 +157,24 @@ step_z3d_warp_s2() {
     --features "$C/toy_2to4_train_1600" --init "$R/warp_s1/model" --out "$R/warp_s2_dl10" --threads 1 \
     --set train.seed=0 --set train.steps=600 --set train.ckpt_every=100 \
     --set model.dit.camera_conditioning=rays_warp --set depth_loss_weight=10.0
+}
+
+# Follow-ups (docs/models.md): DD at the shipped Z3D's budget (3000 + 600 steps, the comparison
+# T3 asks for), and Z3D's stage 1 continued with the decoded-depth loss (1000 steps from warp_s1).
+step_dd_s1_long() {
+  train "$R/dd_s1_long" z3d train dd --data "$D" --backbone "$BB" --out "$R/dd_s1_long" --threads 1 --steps 3000 \
+    --set train.ckpt_every=100
+}
+step_dd_s2_long() {
+  train "$R/dd_s2_long" z3d train dd --preset dd_toy_2to4 --data "$D" --backbone "$BB" --init "$R/dd_s1_long/model" \
+    --out "$R/dd_s2_long" --threads 1 --steps 600 --set train.ckpt_every=100
+}
+step_z3d_warp_dl10_s1() {
+  train "$R/warp_dl10_s1" z3d train z3d --config toy --stage 1 --backbone "$BB" --data "$D" \
+    --features "$C/toy_1to1_train" --init "$R/warp_s1/model" --out "$R/warp_dl10_s1" --threads 1 \
+    --set data.val_features="$C/toy_1to1_test" --set train.seed=1 --set train.steps=1000 \
+    --set train.val_every=500 --set train.ckpt_every=100 --set model.dit.camera_conditioning=rays_warp \
+    --set depth_loss_weight=10.0
 }
 
 # LVSM does not use the 3DFM (it renders RGB; the 3DFM reads its output at evaluation).
