@@ -14,7 +14,7 @@
 # rays_prior, pose12, rays, rays_warp), features_2to4_1600, z3d_rays_s1, z3d_rays_s2, z3d_warp_s1;
 # the objective's (decoded-depth loss): features_more_1to1, z3d_objective_ablation; the shipped
 # Z3D: features_1to1, features_2to4_1600, z3d_warp_s1, z3d_warp_s2; follow-ups: dd_s1_long,
-# dd_s2_long, z3d_warp_dl10_s1.
+# dd_s2_long, z3d_warp_dl10_s1, z3d_warp_dl10_s2.
 # BF16=1 encodes the caches under bf16 autocast (only where the CPU has AMX; fp32 elsewhere).
 # Re-runnable: a finished run (OUT/model/config.json) is skipped, a begun one (a non-empty OUT)
 # resumes from its last checkpoint (from step 0 when it has none: `z3d train` refuses a non-empty
@@ -175,6 +175,12 @@ step_z3d_warp_dl10_s1() {
     --set data.val_features="$C/toy_1to1_test" --set train.seed=1 --set train.steps=1000 \
     --set train.val_every=500 --set train.ckpt_every=100 --set model.dit.camera_conditioning=rays_warp \
     --set depth_loss_weight=10.0
+}
+step_z3d_warp_dl10_s2() {
+  train "$R/warp_dl10_s2" z3d train z3d --config toy --stage 2 --backbone "$BB" --data "$D" \
+    --features "$C/toy_2to4_train_1600" --init "$R/warp_dl10_s1/model" --out "$R/warp_dl10_s2" --threads 1 \
+    --set train.seed=0 --set train.steps=600 --set train.ckpt_every=100 \
+    --set model.dit.camera_conditioning=rays_warp --set depth_loss_weight=10.0
 }
 
 # LVSM does not use the 3DFM (it renders RGB; the 3DFM reads its output at evaluation).
