@@ -152,12 +152,13 @@ step_z3d_objective_ablation() {
 }
 # The shipped Z3D: z3d_warp_s1 (3000 rays_warp steps), then 600 stage-2 steps from the 1600-sample
 # 2->4 cache with the decoded-depth loss at weight 10.
-step_z3d_warp_s2() {
-  train "$R/warp_s2_dl10" z3d train z3d --config toy --stage 2 --backbone "$BB" --data "$D" \
-    --features "$C/toy_2to4_train_1600" --init "$R/warp_s1/model" --out "$R/warp_s2_dl10" --threads 1 \
+warp_s2() { # NAME INIT: the shipped stage-2 recipe (rays_warp, decoded-depth loss 10) from stage-1 run INIT
+  train "$R/$1" z3d train z3d --config toy --stage 2 --backbone "$BB" --data "$D" \
+    --features "$C/toy_2to4_train_1600" --init "$R/$2/model" --out "$R/$1" --threads 1 \
     --set train.seed=0 --set train.steps=600 --set train.ckpt_every=100 \
     --set model.dit.camera_conditioning=rays_warp --set depth_loss_weight=10.0
 }
+step_z3d_warp_s2() { warp_s2 warp_s2_dl10 warp_s1; }
 
 # Follow-ups (docs/models.md): DD at the shipped Z3D's budget (3000 + 600 steps, the comparison
 # T3 asks for), and Z3D's stage 1 continued with the decoded-depth loss (1000 steps from warp_s1).
@@ -176,12 +177,7 @@ step_z3d_warp_dl10_s1() {
     --set train.val_every=500 --set train.ckpt_every=100 --set model.dit.camera_conditioning=rays_warp \
     --set depth_loss_weight=10.0
 }
-step_z3d_warp_dl10_s2() {
-  train "$R/warp_dl10_s2" z3d train z3d --config toy --stage 2 --backbone "$BB" --data "$D" \
-    --features "$C/toy_2to4_train_1600" --init "$R/warp_dl10_s1/model" --out "$R/warp_dl10_s2" --threads 1 \
-    --set train.seed=0 --set train.steps=600 --set train.ckpt_every=100 \
-    --set model.dit.camera_conditioning=rays_warp --set depth_loss_weight=10.0
-}
+step_z3d_warp_dl10_s2() { warp_s2 warp_dl10_s2 warp_dl10_s1; }
 
 # LVSM does not use the 3DFM (it renders RGB; the 3DFM reads its output at evaluation).
 step_lvsm() {

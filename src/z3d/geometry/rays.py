@@ -23,7 +23,7 @@ from __future__ import annotations
 import torch
 
 from z3d.geometry.cameras import relative_pose
-from z3d.geometry.projection import reproject_depth
+from z3d.geometry.projection import project_points, reproject_depth
 from z3d.utils.shapes import check_shapes
 
 PLUCKER_DIM = 6
@@ -245,18 +245,13 @@ def warp_source_indices(
     ref = cam_from_world_src[:, :1]  # [B, 1, 4, 4]
     tgt_in_ref = _in_reference_frame(cam_from_world_tgt, ref, translation_scale)  # tgt <- ref
     src_in_ref = _in_reference_frame(cam_from_world_src, ref, translation_scale)  # src <- ref
-    ref_from_tgt = torch.linalg.inv(tgt_in_ref)  # [B, S_tgt, 4, 4]
-    p_ref = p_tgt @ ref_from_tgt[..., :3, :3].transpose(-1, -2) + ref_from_tgt[..., None, :3, 3]
     index = torch.zeros(B, S_tgt, P, dtype=torch.long, device=depth_tgt.device)
     valid = torch.zeros(B, S_tgt, P, dtype=torch.bool, device=depth_tgt.device)
     for s in reversed(range(S_src)):  # source 0 last, so it wins where several see the point
-        T = src_in_ref[:, s][:, None]  # [B, 1, 4, 4]
-        p_src = p_ref @ T[..., :3, :3].transpose(-1, -2) + T[..., None, :3, 3]  # [B, S_tgt, P, 3]
-        Ks = K_src.double()[:, s][:, None]  # [B, 1, 3, 3]
-        zs = p_src[..., 2]
-        zs_safe = torch.where(zs > 1e-9, zs, torch.ones_like(zs))
-        u = Ks[..., 0:1, 0] * p_src[..., 0] / zs_safe + Ks[..., 0:1, 2]
-        v = Ks[..., 1:2, 1] * p_src[..., 1] / zs_safe + Ks[..., 1:2, 2]
+        src_from_tgt = relative_pose(src_in_ref[:, s, None], tgt_in_ref)  # [B, S_tgt, 4, 4]
+        Ks = K_src.double()[:, s, None].expand(B, S_tgt, 3, 3)
+        uv_src, zs = project_points(p_tgt, Ks, src_from_tgt)  # [B, S_tgt, P, 2], [B, S_tgt, P]
+        u, v = uv_src[..., 0], uv_src[..., 1]
         col, row = torch.floor((u + 0.5) / patch_size), torch.floor((v + 0.5) / patch_size)
         lands = (zs > 1e-9) & (col >= 0) & (col < w) & (row >= 0) & (row < h) & (count > 0)
         flat = (s * P + row.clamp(0, h - 1) * w + col.clamp(0, w - 1)).long()

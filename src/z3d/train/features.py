@@ -26,9 +26,7 @@ Format-1 caches still load; their samples carry no intrinsics or source depth.
 
 from __future__ import annotations
 
-import bisect
 import contextlib
-import itertools
 import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -36,7 +34,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import torch
-from torch.utils.data import Dataset
+from torch.utils.data import ConcatDataset, Dataset
 
 from z3d.data.sample import collate
 from z3d.utils.io import atomic_path, write_json_atomic
@@ -262,7 +260,37 @@ def write_feature_cache(
 
 
 # -- reading ----------------------------------------------------------------------------------
-class FeatureCache(Dataset):
+class _CachedSamples:
+    """What a feature cache (or a union of like ones) says of its samples, read from ``index``."""
+
+    index: dict[str, Any]
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        return (int(self.index["grid"][0]), int(self.index["grid"][1]))
+
+    @property
+    def num_sources(self) -> int:
+        return int(self.index["num_sources"])
+
+    @property
+    def num_targets(self) -> int:
+        return int(self.index["num_targets"])
+
+    @property
+    def token_dim(self) -> int:
+        return int(self.index["token_dim"])
+
+    @property
+    def backbone_info(self) -> dict[str, Any]:
+        return dict(self.index.get("backbone", {}))
+
+    def target_tokens(self, indices: Sequence[int]) -> list[torch.Tensor]:
+        """Target tokens of ``indices`` (the standardiser's calibration set)."""
+        return [self[i].target_tokens for i in indices]  # type: ignore[index]
+
+
+class FeatureCache(_CachedSamples, Dataset):
     """A complete feature cache as a dataset of :class:`CachedFeatures`.
 
     Args:
@@ -316,26 +344,6 @@ class FeatureCache(Dataset):
             handle = self._handles[shard_idx] = safe_open(str(path), framework="pt")
         return handle
 
-    @property
-    def grid(self) -> tuple[int, int]:
-        return (int(self.index["grid"][0]), int(self.index["grid"][1]))
-
-    @property
-    def num_sources(self) -> int:
-        return int(self.index["num_sources"])
-
-    @property
-    def num_targets(self) -> int:
-        return int(self.index["num_targets"])
-
-    @property
-    def token_dim(self) -> int:
-        return int(self.index["token_dim"])
-
-    @property
-    def backbone_info(self) -> dict[str, Any]:
-        return dict(self.index.get("backbone", {}))
-
     def __len__(self) -> int:
         return int(self.index["num_samples"])
 
@@ -363,17 +371,14 @@ class FeatureCache(Dataset):
             source_depth=get("source_depth").float() if has_geometry else None,
         )
 
-    def target_tokens(self, indices: Sequence[int]) -> list[torch.Tensor]:
-        """Target tokens of ``indices`` (the standardiser's calibration set)."""
-        return [self[i].target_tokens for i in indices]
 
-
-class FeatureCaches(Dataset):
+class FeatureCaches(_CachedSamples, ConcatDataset):
     """Several feature caches of the same kind as one dataset, in the order given.
 
     Every cache must hold the same sample shape (grid, taps, sources and targets, token
     width) from the same backbone; item ``i`` of the union is item ``i - offset`` of the
-    cache it falls in, so positions (and the per-item generators) stay deterministic.
+    cache it falls in (``torch.utils.data.ConcatDataset``), so positions (and the per-item
+    generators) stay deterministic.
 
     Args:
         caches: the member caches (at least one).
@@ -395,42 +400,8 @@ class FeatureCaches(Dataset):
                     )
             if first.backbone_info.get("config") != other.backbone_info.get("config"):
                 raise ValueError(f"{other.directory}: written with another backbone than {first.directory}")
-        self.caches = list(caches)
+        super().__init__(caches)
         self.index = first.index
-        self.offsets = [0, *itertools.accumulate(len(c) for c in self.caches)]
-
-    @property
-    def grid(self) -> tuple[int, int]:
-        return self.caches[0].grid
-
-    @property
-    def num_sources(self) -> int:
-        return self.caches[0].num_sources
-
-    @property
-    def num_targets(self) -> int:
-        return self.caches[0].num_targets
-
-    @property
-    def token_dim(self) -> int:
-        return self.caches[0].token_dim
-
-    @property
-    def backbone_info(self) -> dict[str, Any]:
-        return self.caches[0].backbone_info
-
-    def __len__(self) -> int:
-        return self.offsets[-1]
 
     def __repr__(self) -> str:
-        return f"FeatureCaches({[str(c.directory) for c in self.caches]!r})"
-
-    def __getitem__(self, i: int) -> CachedFeatures:
-        if not 0 <= i < len(self):
-            raise IndexError(f"index {i} out of range for {len(self)} cached samples")
-        k = bisect.bisect_right(self.offsets, i) - 1
-        return self.caches[k][i - self.offsets[k]]
-
-    def target_tokens(self, indices: Sequence[int]) -> list[torch.Tensor]:
-        """Target tokens of ``indices`` (the standardiser's calibration set)."""
-        return [self[i].target_tokens for i in indices]
+        return f"FeatureCaches({[str(c.directory) for c in self.datasets]!r})"

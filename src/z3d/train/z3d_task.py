@@ -281,7 +281,6 @@ class Z3DTrainModule(nn.Module):
         self.standardizer = model.standardizer
         self._outside = Outside(model)
         self.depth_loss_weight = float(depth_loss_weight)
-        self.last_terms: dict[str, torch.Tensor] = {}
 
     @property
     def z3d(self) -> Z3DModel:
@@ -313,11 +312,9 @@ class Z3DTrainModule(nn.Module):
             source_geometry=None if src_geo is None else src_geo.to(device), return_x0=with_depth,
         )  # fmt: skip
         if not with_depth:
-            self.last_terms = {"flow_mse": out.detach()}
             return out
         flow_mse, x0_hat, _ = out
         depth_l1 = decoded_depth_loss(z3d, x0_hat, tokens, grid=grid, sources=taps)
-        self.last_terms = {"flow_mse": flow_mse.detach(), "depth_l1": depth_l1.detach()}
         return flow_mse + self.depth_loss_weight * depth_l1
 
     def _camera_geometry(self, batch: Z3DBatch, taps, grid):
@@ -406,11 +403,11 @@ class Z3DTask(FrozenBackboneTask):
             d = self.config.data
             if d.extra_features and not d.features:
                 raise ValueError("data.extra_features: needs data.features (the first feature cache)")
-            if d.features and d.extra_features:
+            if d.features:
                 caches = [self._feature_cache(x) for x in (d.features, *d.extra_features)]
-                self._train_set = FeatureCaches(caches)
+                self._train_set = caches[0] if len(caches) == 1 else FeatureCaches(caches)
             else:
-                self._train_set = self._feature_cache(d.features) if d.features else scene_dataset(d, d.split)
+                self._train_set = scene_dataset(d, d.split)
         return self._train_set
 
     def val_dataset(self) -> Dataset | None:
@@ -462,7 +459,7 @@ class Z3DTask(FrozenBackboneTask):
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         generators = [sample_generator(seed, p) for p in batch.positions]
         loss = model(batch, generators)
-        return loss, dict(unwrap_model(model).last_terms) or {"flow_mse": loss.detach()}
+        return loss, {"flow_mse": loss.detach()}
 
     def export(self, model: nn.Module, directory: Path) -> None:
         """Save the (EMA) weights as a :class:`~z3d.pipeline.Z3DPipeline` directory."""
