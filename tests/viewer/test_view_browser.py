@@ -160,11 +160,11 @@ def test_view_in_browser_moves_camera_and_predicts(tmp_path):
         sheared[0, 1] += 0.5  # not a rotation
         bad_id = client.move(sheared)
         browser.wait_for(
-            lambda: client.state()["error"] if client.state()["running"] is None else None,
+            lambda: (lambda st: st["error"] if st["error_request"] == bad_id else None)(client.state()),
             timeout=30, what="the error of a non-rigid camera",
         )  # fmt: skip
         state = client.state()
-        assert state["latest_request"] == bad_id and "cam_from_world" in state["error"], state
+        assert state["error_request"] == bad_id and "cam_from_world" in state["error"], state
         assert client.wait_shown(client.snap(0), timeout=90)["gt_camera"] == "view 001"
 
         # A progress bar while a (longer) prediction runs, none once it is shown.

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import socket
+import threading
 import time
 from types import SimpleNamespace
 
@@ -24,9 +25,15 @@ class _StubModels:
 
     def __init__(self) -> None:
         self.requests = []
+        self.hold = None  # a threading.Event to wait for before answering, if set
 
     def predict(self, request):
         self.requests.append(request)
+        R = request.cam_from_world[:3, :3]
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-5):  # as the pipeline's validation does
+            raise ValueError("targets_cam_from_world rotation: rotation is not orthonormal")
+        if self.hold is not None:
+            self.hold.wait(10)
         depth = np.full((8, 8), 2.0, np.float32)
         return ViewerPrediction(
             request=request, depth=depth, depth_std=0.1 * depth, K=np.eye(3), points=np.zeros((1, 3), np.float32),
@@ -91,3 +98,23 @@ def test_saves_never_overwrite(app):
     assert all((p / "virtual_001.txt").is_file() for p in preds)
     with pytest.raises(ValueError, match="method"):
         app.configure(method="LVSM")
+
+
+def test_an_error_names_its_request(app):
+    """The error state names the request it belongs to, so a later request never inherits it."""
+    _wait_shown(app, 1)
+    sheared = app.inputs.cameras[0].cam_from_world.copy()
+    sheared[0, 1] += 0.5  # not a rotation: the stub raises, as the pipeline does
+    app.models.hold = release = threading.Event()
+    bad_id = app.move_camera(sheared)
+    deadline = time.monotonic() + 10
+    while app.state()["error_request"] != bad_id and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert app.state()["error_request"] == bad_id and "rotation" in app.state()["error"]
+    good_id = app.snap_to_camera(0)  # held in predict: the old error is still the state's
+    state = app.state()
+    assert state["latest_request"] == good_id and state["error_request"] == bad_id
+    release.set()
+    shown = _wait_shown(app, good_id)
+    assert shown["gt_camera"] == app.inputs.cameras[0].name
+    assert app.state()["error"] is None and app.state()["error_request"] is None

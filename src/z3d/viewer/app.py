@@ -102,6 +102,7 @@ class ViewerApp:
         self._shown: dict[str, Any] | None = None
         self._last: ViewerPrediction | None = None
         self._error: str | None = model_error
+        self._error_request: int | None = None  # the request whose error ``_error`` is
         self._has_source_points = False
         self._nodes: dict[str, Any] = {}  # scene nodes the checkboxes toggle
         self._configuring = False
@@ -336,7 +337,7 @@ class ViewerApp:
     def _on_error(self, request: ViewRequest, err: BaseException) -> None:
         message = f"{type(err).__name__}: {err}" if not isinstance(err, ValueError) else str(err)
         with self._lock:
-            self._running, self._error = None, message
+            self._running, self._error, self._error_request = None, message, request.request_id
         self.progress.visible = False
         self.status.content = self._error_text(message)
 
@@ -390,7 +391,7 @@ class ViewerApp:
         )
         self.progress.visible = False
         with self._lock:
-            self._running, self._error, self._last = None, None, pred
+            self._running, self._error, self._error_request, self._last = None, None, None, pred
             self._shown = {
                 "request_id": request.request_id,
                 "method": request.method,
@@ -499,6 +500,7 @@ class ViewerApp:
                 "latest_request": self._next_id,
                 "running": self._running,
                 "error": self._error,
+                "error_request": self._error_request,
                 "shown": self._shown,
                 "superseded": self.worker.num_superseded if self.worker is not None else 0,
                 "source_views": list(self.inputs.source_views) if self.inputs.source_views else None,

@@ -4,7 +4,8 @@ It drives the viewer through the same server-side calls a GUI event makes, so a 
 benchmark can move the virtual camera and read back exactly what was predicted and shown:
 
 - ``GET /state``: :meth:`ViewerApp.state` as JSON (the shown prediction's request id,
-  camera, settings, latency, panel digest; errors; the running request);
+  camera, settings, latency, panel digest; the latest error and the request it belongs to
+  (``error_request``); the running request);
 - ``POST /camera`` ``{"cam_from_world": 4x4, "K": 3x3?}``: move the virtual camera there
   (OpenCV world -> camera; ``K`` in source-image pixels, default unchanged) and predict;
   answers ``{"request_id": n}``;
@@ -164,11 +165,7 @@ class ControlClient:
             shown = state.get("shown") or {}
             if shown.get("request_id") == request_id:
                 return shown
-            if (
-                state.get("error")
-                and state.get("running") is None
-                and state.get("latest_request") == request_id
-            ):
+            if state.get("error") and state.get("error_request") == request_id:
                 raise RuntimeError(f"request {request_id}: {state['error']}")
             time.sleep(0.05)
         raise TimeoutError(f"request {request_id}: not shown within {timeout:.0f} s")
