@@ -12,7 +12,8 @@
 # caches the 2->4 samples too, for longer stage-2 runs (--features, as in z3d_s1).
 # The camera-conditioning runs (docs/models.md): features_1to1, z3d_ablation (four 400-step arms:
 # rays_prior, pose12, rays, rays_warp), features_2to4_1600, z3d_rays_s1, z3d_rays_s2, z3d_warp_s1;
-# the objective's (decoded-depth loss): features_more_1to1, z3d_objective_ablation; the shipped
+# the objective's (decoded-depth loss): features_more_1to1, z3d_objective_ablation; the output's
+# (velocity or clean tokens): z3d_prediction_ablation; the shipped
 # Z3D: features_1to1, features_2to4_1600, z3d_warp_s1, z3d_warp_s2; follow-ups: dd_s1_long,
 # dd_s2_long, z3d_warp_dl10_s1, z3d_warp_dl10_s2.
 # BF16=1 encodes the caches under bf16 autocast (only where the CPU has AMX; fp32 elsewhere).
@@ -149,6 +150,15 @@ step_z3d_objective_ablation() {
   abl_warp abl_rays_warp_dl100 --set depth_loss_weight=100.0
   abl_warp abl_rays_warp_dl1_d8 --set depth_loss_weight=1.0 --set model.dit.depth=8
   abl_warp abl_rays_warp_more --set "data.extra_features=[\"$C/toy_more_1to1_train\"]"
+}
+# What the DiT's output means at equal compute (docs/models.md#velocity-or-clean-tokens): the
+# decoded-depth-loss arm above (velocity, the paper's), the clean tokens (x-prediction with the
+# velocity loss), and the clean tokens as a correction of the warped source token.
+step_z3d_prediction_ablation() {
+  abl_warp abl_rays_warp_dl10 --set depth_loss_weight=10.0
+  abl_warp abl_warp_sample_dl10 --set depth_loss_weight=10.0 --set model.dit.prediction=sample
+  abl_warp abl_warp_residual_dl10 --set depth_loss_weight=10.0 --set model.dit.prediction=sample \
+    --set model.dit.warp_residual=true
 }
 # The shipped Z3D: z3d_warp_s1 (3000 rays_warp steps), then 600 stage-2 steps from the 1600-sample
 # 2->4 cache with the decoded-depth loss at weight 10.

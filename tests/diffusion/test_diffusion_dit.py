@@ -254,3 +254,58 @@ def test_camera_conditioning_dims_and_paper_default() -> None:
     assert _config(camera_conditioning="rays_prior", prior_cells=7).target_geometry_dim == 6 + 2 * 49
     with pytest.raises(ValueError, match="camera_conditioning"):
         _config(camera_conditioning="plucker")
+
+
+# -- what the output means: velocity (the paper) or the clean sample ------------------------------
+def _warp_inputs(cfg: DiTConfig):
+    x_t, t, pose12, sources = _inputs(2, 1, 2, (2, 3))
+    t = torch.tensor([0.7, 0.02])  # the second below sample_sigma_min
+    gen = torch.Generator().manual_seed(5)
+    tgt_geo = torch.randn(2, 2, 6, cfg.target_geometry_dim, generator=gen)
+    tgt_geo[..., -1] = (torch.rand(2, 2, 6, generator=gen) > 0.5).float()  # the validity flag
+    tgt_geo[..., -cfg.in_dim - 1 : -1] *= tgt_geo[..., -1:]  # camera_geometry zeroes the unseen
+    src_geo = torch.randn(2, 1, 6, cfg.source_geometry_dim, generator=gen)
+    kwargs = dict(grid=(2, 3), sources=sources, target_geometry=tgt_geo, source_geometry=src_geo)
+    return x_t, t, pose12, kwargs
+
+
+def test_sample_prediction_returns_the_velocity_of_its_clean_tokens() -> None:
+    cfg = _config(camera_conditioning="rays_warp", prior_cells=2, prediction="sample")
+    x_t, t, pose12, kwargs = _warp_inputs(cfg)
+    sigma = t.clamp_min(cfg.sample_sigma_min)[:, None, None, None]
+    with torch.no_grad():
+        v0 = DiT(cfg)(x_t, t, pose12, **kwargs)  # zero-initialised output: x̂0 = 0
+        torch.testing.assert_close(v0, x_t / sigma)
+        model = _randomize(DiT(cfg)).eval()
+        v = model(x_t, t, pose12, **kwargs)
+        x0_hat = x_t - sigma * v
+        # One Euler step from σ to 0 lands on the predicted clean tokens.
+        torch.testing.assert_close(x_t[:1] - t[0] * v[:1], x0_hat[:1], atol=1e-5, rtol=1e-5)
+        # The residual variant adds exactly the warped token (0 where no source sees the patch).
+        residual = DiT(dataclasses.replace(cfg, warp_residual=True)).eval()
+        residual.load_state_dict(model.state_dict())
+        warped = kwargs["target_geometry"][..., -cfg.in_dim - 1 : -1]
+        x0_res = x_t - sigma * residual(x_t, t, pose12, **kwargs)
+        torch.testing.assert_close(x0_res, x0_hat + warped, atol=1e-5, rtol=1e-5)
+        assert (warped[kwargs["target_geometry"][..., -1] == 0] == 0).all()
+        # Zero-initialised, the residual model is the token-space reprojection.
+        fresh = DiT(dataclasses.replace(cfg, warp_residual=True))(x_t, t, pose12, **kwargs)
+        torch.testing.assert_close(x_t - sigma * fresh, warped, atol=1e-5, rtol=1e-5)
+
+
+def test_prediction_config() -> None:
+    assert (_config().prediction, _config().warp_residual) == ("velocity", False)  # the paper's
+    with pytest.raises(ValueError, match="prediction"):
+        _config(prediction="epsilon")
+    with pytest.raises(ValueError, match="sample_sigma_min"):
+        _config(prediction="sample", sample_sigma_min=0.0)
+    with pytest.raises(ValueError, match="warp_residual needs"):
+        _config(camera_conditioning="rays_warp", warp_residual=True)  # velocity: no clean sample to add to
+    with pytest.raises(ValueError, match="warp_residual needs"):
+        _config(camera_conditioning="rays", prediction="sample", warp_residual=True)
+    cfg = _config(camera_conditioning="rays_warp", prediction="sample", warp_residual=True)
+    assert config_from_dict(DiTConfig, config_to_dict(cfg)) == cfg
+    old = config_to_dict(_config(camera_conditioning="rays_warp"))  # a config written before these fields
+    for key in ("prediction", "sample_sigma_min", "warp_residual"):
+        old.pop(key)
+    assert config_from_dict(DiTConfig, old).prediction == "velocity"

@@ -11,7 +11,8 @@ Reads in the table's order:
    (all target views attend jointly), cross-attention to the source tokens of all taps,
    adaLN-Zero MLP.
 5. ``FinalLayer``: adaLN-Zero cross-attention + MLP, then a zero-initialised linear to the
-   token dimension: the predicted flow velocity ``ε − x0``.
+   token dimension: the predicted flow velocity ``ε − x0`` (or, with
+   ``DiTConfig.prediction="sample"``, the clean tokens, returned as their velocity).
 
 Camera conditioning (``DiTConfig.camera_conditioning``): ``"pose12"`` is the paper's (the
 12-d pose through adaLN only). ``"rays"`` adds, on top, an embedding of every target token's
@@ -81,6 +82,16 @@ class DiTConfig:
             depth per target token), ``"rays_warp"`` (+ the warped source token); see the
             module docstring.
         prior_cells: cells per patch side of the reprojected-depth prior (``"rays_prior"``).
+        prediction: what the final layer's output means. ``"velocity"`` (the paper): it is the
+            velocity ``ε − x0``. ``"sample"``: it is the clean tokens ``x̂0``, turned into the
+            velocity ``(x_σ − x̂0) / max(σ, sample_sigma_min)`` that ``forward`` returns, so the
+            loss, the solvers and the decoded-depth loss are unchanged (x-prediction with the
+            velocity loss: the loss is ``|x̂0 − x0|² / σ²``).
+        sample_sigma_min: the floor on σ in that conversion (the loss weight is at most its
+            inverse square).
+        warp_residual: with ``"rays_warp"`` and ``"sample"``: ``x̂0`` is the warped source
+            token (where a source sees the patch; 0 elsewhere) plus the output, so the
+            zero-initialised model starts as the token-space reprojection and learns a correction.
     """
 
     width: int
@@ -104,6 +115,9 @@ class DiTConfig:
     pose_encoder: PoseEncoderConfig = field(default_factory=PoseEncoderConfig)
     camera_conditioning: CameraConditioning = "pose12"
     prior_cells: int = 7
+    prediction: Literal["velocity", "sample"] = "velocity"
+    sample_sigma_min: float = 0.05
+    warp_residual: bool = False
 
     def __post_init__(self) -> None:
         for name in ("width", "depth", "num_heads", "num_taps", "max_views", "frequency_embedding_size"):
@@ -127,6 +141,15 @@ class DiTConfig:
             )
         if self.prior_cells < 1:
             raise ValueError(f"DiTConfig.prior_cells must be >= 1, got {self.prior_cells}")
+        if self.prediction not in ("velocity", "sample"):
+            raise ValueError(f"DiTConfig.prediction: unknown {self.prediction!r} (velocity or sample)")
+        if not 0.0 < self.sample_sigma_min <= 1.0:
+            raise ValueError(f"DiTConfig.sample_sigma_min must be in (0, 1], got {self.sample_sigma_min}")
+        if self.warp_residual and (self.prediction != "sample" or self.camera_conditioning != "rays_warp"):
+            raise ValueError(
+                "DiTConfig.warp_residual needs prediction='sample' and camera_conditioning='rays_warp', "
+                f"got {self.prediction!r} and {self.camera_conditioning!r}"
+            )
 
     @property
     def in_dim(self) -> int:
@@ -568,4 +591,11 @@ class DiT(nn.Module):
                 x = checkpoint(block, x, c, pos, kv, use_reentrant=False)
             else:
                 x = block(x, c, pos, kv)
-        return self.final_layer(x, c, context.layers[-1])  # (B, S_tgt, P, C)
+        out = self.final_layer(x, c, context.layers[-1])  # (B, S_tgt, P, C)
+        if cfg.prediction == "velocity":
+            return out
+        x0 = out
+        if cfg.warp_residual:  # the warped token (0 where no source sees the patch): see camera_geometry
+            x0 = x0 + target_geometry[..., -cfg.in_dim - 1 : -1].to(out.dtype)
+        sigma = t.to(out.dtype).clamp_min(cfg.sample_sigma_min)[:, None, None, None]
+        return (x_t.to(out.dtype) - x0) / sigma  # the velocity of the predicted clean tokens
