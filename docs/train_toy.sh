@@ -13,7 +13,8 @@
 # The camera-conditioning runs (docs/models.md): features_1to1, z3d_ablation (four 400-step arms:
 # rays_prior, pose12, rays, rays_warp), features_2to4_1600, z3d_rays_s1, z3d_rays_s2, z3d_warp_s1;
 # the objective's (decoded-depth loss): features_more_1to1, z3d_objective_ablation; the output's
-# (velocity or clean tokens): z3d_prediction_ablation; the shipped
+# (velocity or clean tokens): z3d_prediction_ablation, z3d_residual_abl_s2,
+# z3d_residual_s1, z3d_residual_s2; the shipped
 # Z3D: features_1to1, features_2to4_1600, z3d_warp_s1, z3d_warp_s2; follow-ups: dd_s1_long,
 # dd_s2_long, z3d_warp_dl10_s1, z3d_warp_dl10_s2.
 # BF16=1 encodes the caches under bf16 autocast (only where the CPU has AMX; fp32 elsewhere).
@@ -160,13 +161,28 @@ step_z3d_prediction_ablation() {
   abl_warp abl_warp_residual_dl10 --set depth_loss_weight=10.0 --set model.dit.prediction=sample \
     --set model.dit.warp_residual=true
 }
+# Its winner (the warp residual; clean tokens alone are level with it) at stage 2: the 400-step
+# arm, then the shipped stage-2 recipe, a first look at 2->4 (needs features_2to4_1600); and
+# trained longer at stage 1 (1500 steps with the loss).
+RESIDUAL=(--set model.dit.prediction=sample --set model.dit.warp_residual=true)
+step_z3d_residual_abl_s2() { warp_s2 residual_abl_s2 abl_warp_residual_dl10 "${RESIDUAL[@]}"; }
+step_z3d_residual_s1() {
+  train "$R/residual_s1" z3d train z3d --config toy --stage 1 --backbone "$BB" --data "$D" \
+    --features "$C/toy_1to1_train" --out "$R/residual_s1" --threads 1 \
+    --set data.val_features="$C/toy_1to1_test" --set train.seed=0 --set train.steps=1500 \
+    --set train.val_every=500 --set train.ckpt_every=100 --set model.dit.camera_conditioning=rays_warp \
+    --set depth_loss_weight=10.0 "${RESIDUAL[@]}"
+}
+step_z3d_residual_s2() { warp_s2 residual_s2 residual_s1 "${RESIDUAL[@]}"; }
 # The shipped Z3D: z3d_warp_s1 (3000 rays_warp steps), then 600 stage-2 steps from the 1600-sample
 # 2->4 cache with the decoded-depth loss at weight 10.
-warp_s2() { # NAME INIT: the shipped stage-2 recipe (rays_warp, decoded-depth loss 10) from stage-1 run INIT
-  train "$R/$1" z3d train z3d --config toy --stage 2 --backbone "$BB" --data "$D" \
-    --features "$C/toy_2to4_train_1600" --init "$R/$2/model" --out "$R/$1" --threads 1 \
+warp_s2() { # NAME INIT [--set ...]: the shipped stage-2 recipe (rays_warp, decoded-depth loss 10) from stage-1 run INIT
+  local name=$1 init=$2
+  shift 2
+  train "$R/$name" z3d train z3d --config toy --stage 2 --backbone "$BB" --data "$D" \
+    --features "$C/toy_2to4_train_1600" --init "$R/$init/model" --out "$R/$name" --threads 1 \
     --set train.seed=0 --set train.steps=600 --set train.ckpt_every=100 \
-    --set model.dit.camera_conditioning=rays_warp --set depth_loss_weight=10.0
+    --set model.dit.camera_conditioning=rays_warp --set depth_loss_weight=10.0 "$@"
 }
 step_z3d_warp_s2() { warp_s2 warp_s2_dl10 warp_s1; }
 

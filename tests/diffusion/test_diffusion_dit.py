@@ -309,3 +309,23 @@ def test_prediction_config() -> None:
     for key in ("prediction", "sample_sigma_min", "warp_residual"):
         old.pop(key)
     assert config_from_dict(DiTConfig, old).prediction == "velocity"
+
+
+def test_the_training_loss_sees_the_predicted_clean_tokens() -> None:
+    """flow_matching_loss's x̂0 is the sample prediction (σ ≥ σ_min); its loss is |x̂0 − x0|² / σ²."""
+    from z3d.diffusion.objective import flow_matching_loss
+    from z3d.diffusion.schedules import FlowMatchingConfig
+
+    cfg = _config(camera_conditioning="rays_warp", prior_cells=2, prediction="sample", warp_residual=True)
+    x_t, _, pose12, kwargs = _warp_inputs(cfg)
+    x0 = torch.randn(x_t.shape, generator=torch.Generator().manual_seed(9))
+    warped = kwargs["target_geometry"][..., -cfg.in_dim - 1 : -1]
+    gens = [torch.Generator().manual_seed(i) for i in range(2)]
+    loss, x0_hat, sigma = flow_matching_loss(
+        DiT(cfg), x0, kwargs["sources"], pose12, grid=(2, 3), generators=gens, flow=FlowMatchingConfig(),
+        target_geometry=kwargs["target_geometry"], source_geometry=kwargs["source_geometry"], return_x0=True,
+    )  # fmt: skip
+    assert (sigma >= cfg.sample_sigma_min).all()
+    torch.testing.assert_close(x0_hat, warped, atol=1e-5, rtol=1e-5)  # zero-initialised: the warp
+    expected = (((warped - x0) / sigma[:, None, None, None]) ** 2).mean()
+    torch.testing.assert_close(loss, expected, atol=1e-5, rtol=1e-5)
