@@ -29,20 +29,6 @@ def test_run_demo_writes_everything(eval_bundle, eval_world, tmp_path):
         assert any(p.suffix == ".ply" for p in (figures / "exports").iterdir())
         assert any(p.suffix == ".png" for p in (figures / "exports").iterdir())
     assert all(p.exists() for p in result.files)
-    stages = result.timings["stages_s"]  # on 2+ cores drawn in a second process, waited for at the end
-    assert stages["figures"] > 0 and "figures_wait" in stages
-
-
-def test_figures_overlap_only_with_a_second_core_and_protocol(monkeypatch):
-    from z3d import demo
-
-    monkeypatch.setattr(demo.os, "cpu_count", lambda: 2)
-    assert demo._figure_executor(1) is None  # nothing to overlap with
-    executor = demo._figure_executor(2)
-    assert executor is not None
-    executor.shutdown()
-    monkeypatch.setattr(demo.os, "cpu_count", lambda: 1)
-    assert demo._figure_executor(2) is None
 
 
 def test_cli_eval_and_demo(eval_bundle, eval_world, tmp_path):

@@ -9,18 +9,12 @@ writes the figures (qualitative grid, depth gradients, point clouds, Z3D's uncer
 several samples) and, per kept sample, colour depth PNGs and ``.ply`` point clouds of the
 predicted targets beside the ground truth. ``timings.json`` says where the wall-clock time
 went (:data:`TIMINGS_NAME`: model load, the 3DFM, sampling, decoding, metrics, figures).
-
-On a machine with more than one core the figures of a protocol are drawn in a second process
-(matplotlib, from the records on disk) while the next protocol is evaluated; the demo waits
-for them before it returns.
 """
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Callable
-from concurrent.futures import Executor, Future
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -83,23 +77,6 @@ def demo_scenes_root(bundle_root: Path) -> Path:
     return bundle_root / SCENES_DIR
 
 
-def _timed_figures(out: Path, records_dir: Path) -> tuple[list[Path], float]:
-    """:func:`_figures` and its wall-clock seconds (what a background worker reports)."""
-    start = time.perf_counter()
-    files = _figures(out, records_dir)
-    return files, time.perf_counter() - start
-
-
-def _figure_executor(num_protocols: int) -> Executor | None:
-    """One spawned worker for the figures when they can overlap the next protocol; else None."""
-    if num_protocols < 2 or (os.cpu_count() or 1) < 2:
-        return None
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    return ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
-
-
 def _figures(out: Path, records_dir: Path) -> list[Path]:
     from z3d.eval.export import export_record
     from z3d.eval.figures import gradient_maps, pointcloud_renders, qualitative_grid, uncertainty_map
@@ -140,23 +117,11 @@ def run_demo(
     out = Path(out)
     bundle = resolve_bundle(config.bundle)
     scenes = Path(config.scenes) if config.scenes is not None else demo_scenes_root(bundle.root)
-    tables, files, loaded, pending = {}, [], {}, []
+    tables, files, loaded = {}, [], {}
     start = time.perf_counter()
-    executor = _figure_executor(len(config.protocols))
-    try:
-        with collect_times() as times:
-            for protocol in config.protocols:
-                files += _run_protocol(
-                    out, protocol, scenes, bundle.root, config, loaded, tables, progress, executor, pending
-                )
-            with timed("figures_wait"):  # the background figures still drawing (0 without a worker)
-                for future in pending:
-                    drawn, seconds = future.result()
-                    files += drawn
-                    times.add("figures", seconds)
-    finally:
-        if executor is not None:
-            executor.shutdown(cancel_futures=True)
+    with collect_times() as times:
+        for protocol in config.protocols:
+            files += _run_protocol(out, protocol, scenes, bundle.root, config, loaded, tables, progress)
     timings = _timings(times, time.perf_counter() - start, config)
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / TIMINGS_NAME, timings)
@@ -170,15 +135,8 @@ def _timings(times: StageTimes, total: float, config: DemoConfig) -> dict:
             "config": asdict(config)}  # fmt: skip
 
 
-def _run_protocol(
-    out, protocol, scenes, bundle_root, config, loaded, tables, progress,
-    executor: Executor | None, pending: list[Future],
-) -> list[Path]:  # fmt: skip
-    """One protocol of the demo: runner rows, the table and the figures; returns the files.
-
-    With an ``executor`` the figures are submitted to it (their future appended to ``pending``)
-    instead of drawn here.
-    """
+def _run_protocol(out, protocol, scenes, bundle_root, config, loaded, tables, progress) -> list[Path]:
+    """One protocol of the demo: runner rows, the table and the figures; returns the files."""
     from z3d.eval.loading import build_methods, checkpoint_identity, method_sources
     from z3d.eval.methods import METHOD_NAMES
     from z3d.eval.runner import evaluate
@@ -211,9 +169,6 @@ def _run_protocol(
     with timed("tables"):
         tables[protocol] = summarize(rows, run_dir, title=f"demo scenes, {protocol}")
     files = [run_dir / "samples.jsonl", run_dir / "table.md", run_dir / "table.tex"]
-    if executor is not None:
-        pending.append(executor.submit(_timed_figures, run_dir / "figures", run_dir / "predictions"))
-    else:
-        with timed("figures"):
-            files += _figures(run_dir / "figures", run_dir / "predictions")
+    with timed("figures"):
+        files += _figures(run_dir / "figures", run_dir / "predictions")
     return files
