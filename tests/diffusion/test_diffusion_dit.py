@@ -263,7 +263,7 @@ def _warp_inputs(cfg: DiTConfig):
     gen = torch.Generator().manual_seed(5)
     tgt_geo = torch.randn(2, 2, 6, cfg.target_geometry_dim, generator=gen)
     tgt_geo[..., -1] = (torch.rand(2, 2, 6, generator=gen) > 0.5).float()  # the validity flag
-    tgt_geo[..., -cfg.in_dim - 1 : -1] *= tgt_geo[..., -1:]  # camera_geometry zeroes the unseen
+    tgt_geo[..., cfg.warped_token_slice] *= tgt_geo[..., -1:]  # camera_geometry zeroes the unseen
     src_geo = torch.randn(2, 1, 6, cfg.source_geometry_dim, generator=gen)
     kwargs = dict(grid=(2, 3), sources=sources, target_geometry=tgt_geo, source_geometry=src_geo)
     return x_t, t, pose12, kwargs
@@ -284,7 +284,7 @@ def test_sample_prediction_returns_the_velocity_of_its_clean_tokens() -> None:
         # The residual variant adds exactly the warped token (0 where no source sees the patch).
         residual = DiT(dataclasses.replace(cfg, warp_residual=True)).eval()
         residual.load_state_dict(model.state_dict())
-        warped = kwargs["target_geometry"][..., -cfg.in_dim - 1 : -1]
+        warped = kwargs["target_geometry"][..., cfg.warped_token_slice]
         x0_res = x_t - sigma * residual(x_t, t, pose12, **kwargs)
         torch.testing.assert_close(x0_res, x0_hat + warped, atol=1e-5, rtol=1e-5)
         assert (warped[kwargs["target_geometry"][..., -1] == 0] == 0).all()
@@ -319,7 +319,7 @@ def test_the_training_loss_sees_the_predicted_clean_tokens() -> None:
     cfg = _config(camera_conditioning="rays_warp", prior_cells=2, prediction="sample", warp_residual=True)
     x_t, _, pose12, kwargs = _warp_inputs(cfg)
     x0 = torch.randn(x_t.shape, generator=torch.Generator().manual_seed(9))
-    warped = kwargs["target_geometry"][..., -cfg.in_dim - 1 : -1]
+    warped = kwargs["target_geometry"][..., cfg.warped_token_slice]
     gens = [torch.Generator().manual_seed(i) for i in range(2)]
     loss, x0_hat, sigma = flow_matching_loss(
         DiT(cfg), x0, kwargs["sources"], pose12, grid=(2, 3), generators=gens, flow=FlowMatchingConfig(),

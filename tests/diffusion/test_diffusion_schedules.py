@@ -15,6 +15,7 @@ from z3d.diffusion.schedules import (
     inference_sigmas,
     sample_training_sigmas,
     shift_sigmas,
+    velocity_from_x0,
     velocity_target,
     x0_from_velocity,
 )
@@ -53,6 +54,8 @@ def test_path_velocity_and_x0_are_consistent() -> None:
     assert torch.allclose(x_t[0], x0[0]) and torch.allclose(x_t[2], noise[2])
     v = velocity_target(x0, noise)
     assert torch.allclose(x0_from_velocity(x_t, v, sigma), x0, atol=1e-6)
+    inner = slice(1, 3)  # σ > 0: the velocity of the true x0 is the path's
+    assert torch.allclose(velocity_from_x0(x_t[inner], x0[inner], sigma[inner]), v[inner], atol=1e-5)
     # d x_σ / dσ = ε − x0: a finite difference along the path
     eps = 1e-3
     sigma_b = sigma.clamp(max=1 - eps)

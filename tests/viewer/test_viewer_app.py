@@ -10,6 +10,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from z3d.geometry import validate_cam_from_world
 from z3d.viewer.conventions import viser_from_cam_from_world
 from z3d.viewer.engine import ViewerPrediction
 from z3d.viewer.inputs import default_scene_dir, inputs_from_scene
@@ -29,9 +30,7 @@ class _StubModels:
 
     def predict(self, request):
         self.requests.append(request)
-        R = request.cam_from_world[:3, :3]
-        if not np.allclose(R @ R.T, np.eye(3), atol=1e-5):  # as the pipeline's validation does
-            raise ValueError("targets_cam_from_world rotation: rotation is not orthonormal")
+        validate_cam_from_world(request.cam_from_world)  # raises on a non-rigid camera, as the pipeline does
         if self.hold is not None:
             self.hold.wait(10)
         depth = np.full((8, 8), 2.0, np.float32)

@@ -39,6 +39,7 @@ from torch import nn
 from torch.utils.checkpoint import checkpoint
 
 from z3d.diffusion.pose_encoder import PoseEncoder, PoseEncoderConfig
+from z3d.diffusion.schedules import velocity_from_x0
 from z3d.geometry.rays import PLUCKER_DIM, prior_dim
 from z3d.layers.adaln import AdaLNModulation, gate, modulate
 from z3d.layers.attention import Attention
@@ -171,6 +172,19 @@ class DiTConfig:
         if self.camera_conditioning == "rays_warp":  # + the warped source token and its validity
             return PLUCKER_DIM + prior_dim(self.prior_cells) + self.in_dim + 1
         return 0
+
+    @property
+    def warped_token_slice(self) -> slice:
+        """Where ``"rays_warp"``'s warped source token sits in a target token's geometry features.
+
+        :meth:`z3d.model.Z3DModel.camera_geometry` lays them out as rays, prior, warped token
+        (0 where no source sees the patch), validity flag.
+        """
+        if self.camera_conditioning != "rays_warp":
+            raise ValueError(
+                f"DiTConfig.warped_token_slice: no warped token with {self.camera_conditioning!r}"
+            )
+        return slice(self.target_geometry_dim - self.in_dim - 1, self.target_geometry_dim - 1)
 
     @property
     def source_geometry_dim(self) -> int:
@@ -594,8 +608,5 @@ class DiT(nn.Module):
         out = self.final_layer(x, c, context.layers[-1])  # (B, S_tgt, P, C)
         if cfg.prediction == "velocity":
             return out
-        x0 = out
-        if cfg.warp_residual:  # the warped token (0 where no source sees the patch): see camera_geometry
-            x0 = x0 + target_geometry[..., -cfg.in_dim - 1 : -1].to(out.dtype)
-        sigma = t.to(out.dtype).clamp_min(cfg.sample_sigma_min)[:, None, None, None]
-        return (x_t.to(out.dtype) - x0) / sigma  # the velocity of the predicted clean tokens
+        x0 = out + target_geometry[..., cfg.warped_token_slice].to(out.dtype) if cfg.warp_residual else out
+        return velocity_from_x0(x_t.to(out.dtype), x0, t.clamp_min(cfg.sample_sigma_min))

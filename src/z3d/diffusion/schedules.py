@@ -129,6 +129,16 @@ def x0_from_velocity(x_t: torch.Tensor, velocity: torch.Tensor, sigma: torch.Ten
     return x_t - sigma.to(x_t.dtype) * velocity
 
 
+def velocity_from_x0(x_t: torch.Tensor, x0: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+    """The velocity ``v = (x_σ − x0) / σ`` whose clean estimate is ``x0`` (:func:`x0_from_velocity`'s inverse).
+
+    Shapes:
+        x_t, x0 ``[B, ...]``, sigma ``[B]`` (positive) -> ``[B, ...]``.
+    """
+    sigma = sigma.reshape(-1, *([1] * (x_t.dim() - 1))).to(x_t.dtype)
+    return (x_t - x0) / sigma
+
+
 def sample_training_sigmas(
     batch_size: int,
     *,
