@@ -14,8 +14,9 @@
 # rays_prior, pose12, rays, rays_warp), features_2to4_1600, z3d_rays_s1, z3d_rays_s2, z3d_warp_s1;
 # the objective's (decoded-depth loss): features_more_1to1, z3d_objective_ablation; the output's
 # (velocity or clean tokens): z3d_prediction_ablation, z3d_residual_abl_s2,
-# z3d_residual_s1, z3d_residual_s2; the shipped
-# Z3D: features_1to1, features_2to4_1600, z3d_warp_s1, z3d_warp_s2; follow-ups: dd_s1_long,
+# z3d_residual_s1, z3d_residual_s2; more rooms: world_600, features_1to1_600, z3d_residual600_s1;
+# the shipped Z3D: features_1to1, z3d_prediction_ablation, features_2to4_1600, z3d_residual_abl_s2;
+# the one shipped before it: features_1to1, features_2to4_1600, z3d_warp_s1, z3d_warp_s2; follow-ups: dd_s1_long,
 # dd_s2_long, z3d_warp_dl10_s1, z3d_warp_dl10_s2.
 # BF16=1 encodes the caches under bf16 autocast (only where the CPU has AMX; fp32 elsewhere).
 # Re-runnable: a finished run (OUT/model/config.json) is skipped, a begun one (a non-empty OUT)
@@ -166,13 +167,35 @@ step_z3d_prediction_ablation() {
 # trained longer at stage 1 (1500 steps with the loss).
 RESIDUAL=(--set model.dit.prediction=sample --set model.dit.warp_residual=true)
 step_z3d_residual_abl_s2() { warp_s2 residual_abl_s2 abl_warp_residual_dl10 "${RESIDUAL[@]}"; }
-step_z3d_residual_s1() {
-  train "$R/residual_s1" z3d train z3d --config toy --stage 1 --backbone "$BB" --data "$D" \
-    --features "$C/toy_1to1_train" --out "$R/residual_s1" --threads 1 \
+residual_s1() { # NAME DATA CACHE: the residual arm's recipe for 1500 steps, EMA 0.998 (the preset's)
+  train "$R/$1" z3d train z3d --config toy --stage 1 --backbone "$BB" --data "$2" \
+    --features "$3" --out "$R/$1" --threads 1 \
     --set data.val_features="$C/toy_1to1_test" --set train.seed=0 --set train.steps=1500 \
     --set train.val_every=500 --set train.ckpt_every=100 --set model.dit.camera_conditioning=rays_warp \
     --set depth_loss_weight=10.0 "${RESIDUAL[@]}"
 }
+step_z3d_residual_s1() { residual_s1 residual_s1 "$D" "$C/toy_1to1_train"; }
+# More rooms against over-fitting: the same 1500 steps on 600 train rooms, D's 200 (linked) and
+# 400 more rendered with the same seed into D600 (default data/toy112_600, beside D).
+D600=${D600:-data/toy112_600}
+step_world_600() {
+  if [[ ! -f $D600/.world_done ]]; then
+    mkdir -p "$D600/train"
+    for scene in "$D"/train/train_s0_*; do
+      ln -sfn "$(realpath --relative-to="$D600/train" "$scene")" "$D600/train/$(basename "$scene")"
+    done
+    timed world_600 z3d world generate --out "$D600" --scenes 400 --start-index 200 --views 24 --res 112 \
+      --seed 0 --split train --workers 2
+    timed mine_600 z3d data mine --root "$D600"
+    touch "$D600/.world_done"
+  fi
+}
+step_features_1to1_600() {
+  [[ -f $C/toy_1to1_train_600/index.json ]] && { echo "skip cache 1to1 train 600 (finished)"; return; }
+  timed features_1to1_train_600 z3d features --backbone "$BB" --data "$D600" --split train --setting 1to1 \
+    --out "$C/toy_1to1_train_600" ${BF16:+--bf16} --batch-size 16
+}
+step_z3d_residual600_s1() { residual_s1 residual600_s1 "$D600" "$C/toy_1to1_train_600"; }
 step_z3d_residual_s2() { warp_s2 residual_s2 residual_s1 "${RESIDUAL[@]}"; }
 # The shipped Z3D: z3d_warp_s1 (3000 rays_warp steps), then 600 stage-2 steps from the 1600-sample
 # 2->4 cache with the decoded-depth loss at weight 10.

@@ -115,3 +115,27 @@ def test_shipped_z3d_steps_chain_stage1_into_stage2_with_the_depth_loss(env: dic
     assert "--stage 2" in s2 and f"--init {env['R']}/warp_s1/model" in s2 and "depth_loss_weight=10.0" in s2
     assert all("train.steps=400" in c and "camera_conditioning=rays_warp" in c for c in calls[2:])
     assert any("extra_features" in c and "toy_more_1to1_train" in c for c in calls[2:])
+
+
+def test_more_rooms_steps_link_render_cache_and_train(env: dict[str, str], tmp_path: Path) -> None:
+    """world_600 links D's rooms and renders 400 more once; the 600-room run reads its own cache."""
+    for i in range(2):
+        (Path(env["D"]) / "train" / f"train_s0_{i:05d}").mkdir(parents=True)
+    env = {**env, "D600": str(tmp_path / "data600")}
+    result, calls = _run(env, "world_600", "features_1to1_600", "z3d_residual600_s1")
+    assert result.returncode == 0, result.stderr
+    assert [c.split()[:2] for c in calls] == [
+        ["world", "generate"],
+        ["data", "mine"],
+        ["features", "--backbone"],
+        ["train", "z3d"],
+    ]
+    assert "--start-index 200" in calls[0] and "--seed 0" in calls[0]
+    linked = sorted((tmp_path / "data600" / "train").iterdir())
+    assert [p.name for p in linked] == ["train_s0_00000", "train_s0_00001"]
+    assert all(p.is_symlink() and p.resolve() == Path(env["D"]).resolve() / "train" / p.name for p in linked)
+    assert f"--data {env['D600']}" in calls[3] and "toy_1to1_train_600" in calls[3]
+    assert "model.dit.warp_residual=true" in calls[3] and "train.steps=1500" in calls[3]
+    Path(env["Z3D_CALLS"]).unlink()
+    result, calls = _run(env, "world_600")  # rendered once
+    assert result.returncode == 0 and calls == []

@@ -108,3 +108,28 @@ def test_invalid_gt_is_black(records: list[PredictionRecord], tmp_path):
         rgb = np.asarray(image.convert("RGB"))
     gt_panel = rgb[30:70, 230:270]  # the middle of the GT panel (3rd of 4 columns of 100 px)
     assert gt_panel.max() == 0
+
+
+def test_panel_grid_places_square_panels_without_overlap():
+    """The fixed layout: square panels inside the figure, colorbars right of their group."""
+    from z3d.eval.figures._common import new_figure, panel_grid
+
+    fig = new_figure(num_rows=2, num_cols=5, panel_size=1.5, dpi=50)
+    grid = panel_grid(fig, row_labels=["a_long_row_label_that_wraps", "b"], groups=[2, 3])
+    assert grid.panels.shape == (2, 5) and grid.colorbars.shape == (2, 2) and grid.footer is None
+    assert fig.get_layout_engine() is None
+    fig_w, fig_h = fig.get_size_inches()
+    boxes = [ax.get_position() for ax in (*grid.panels.ravel(), *grid.colorbars.ravel())]
+    for box in boxes:
+        assert 0 <= box.x0 < box.x1 <= 1 and 0 <= box.y0 < box.y1 <= 1
+    for box in (ax.get_position() for ax in grid.panels.ravel()):
+        assert box.width * fig_w == pytest.approx(box.height * fig_h)  # square in inches
+    for i, a in enumerate(boxes):
+        for b in boxes[i + 1 :]:
+            assert a.x1 <= b.x0 + 1e-9 or b.x1 <= a.x0 + 1e-9 or a.y1 <= b.y0 + 1e-9 or b.y1 <= a.y0 + 1e-9
+    # Each group's colorbar lies right of its last panel and left of the next group's first.
+    for r in range(2):
+        assert grid.panels[r, 1].get_position().x1 < grid.colorbars[r, 0].get_position().x0
+        assert grid.colorbars[r, 0].get_position().x1 < grid.panels[r, 2].get_position().x0
+    with pytest.raises(ValueError, match="panel_grid"):
+        panel_grid(fig, row_labels=[], groups=[2])

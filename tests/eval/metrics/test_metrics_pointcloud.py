@@ -84,6 +84,23 @@ def test_accuracy_completion_query_subset():
     assert one[ACC_MEAN] == 10.0 and one[COMP_MEAN] == 10.0
 
 
+def test_accuracy_completion_workers_are_exact():
+    """Threaded nearest-neighbour queries give the same numbers; the default follows torch."""
+    rng = np.random.default_rng(1)
+    gt = rng.uniform(size=(3000, 3))
+    pred = gt + rng.normal(scale=0.1, size=gt.shape)
+    one = accuracy_completion(pred, gt, workers=1)
+    assert accuracy_completion(pred, gt, workers=2) == one
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        assert accuracy_completion(pred, gt) == one
+    finally:
+        torch.set_num_threads(threads)
+    with pytest.raises(ValueError, match="workers"):
+        accuracy_completion(pred, gt, workers=0)
+
+
 def test_evaluate_pointcloud_hand_computed():
     # A 1x2 image, K = [[1, 0, 0.5], [0, 1, 0], [0, 0, 1]]: pixel columns 0 and 1 have x/z = -0.5, +0.5.
     # GT depth [2, 2] -> (-1, 0, 2), (1, 0, 2); pred depth [2, 4] -> (-1, 0, 2), (2, 0, 4).

@@ -17,8 +17,10 @@ import numpy as np
 from z3d.eval.export import valid_depth
 from z3d.eval.figures._common import (
     TargetSelection,
+    add_colorbar,
     check_records,
     new_figure,
+    panel_grid,
     robust_max,
     row_label,
     save_figure,
@@ -108,21 +110,24 @@ def gradient_maps(
     per_record = {id(r): _magnitudes(r, names, space=space) for r in records}
     num_cols = 1 + len(names)
     fig = new_figure(num_rows=len(rows) + 1.5, num_cols=num_cols, panel_size=panel_size, dpi=dpi)
-    grid = fig.add_gridspec(len(rows) + 1, num_cols, height_ratios=[1.0] * len(rows) + [1.5])
+    grid = panel_grid(
+        fig,
+        row_labels=[row_label(record, k) for record, k in rows],
+        groups=[num_cols],
+        footer_height=1.5 * panel_size,
+    )
     for r, (record, k) in enumerate(rows):
         mags = per_record[id(record)]
         vmax = robust_max([mag[k][ok[k]] for mag, ok in mags.values()], percentile=99.0)
-        row_axes = [fig.add_subplot(grid[r, c]) for c in range(num_cols)]
-        row_axes[0].set_ylabel(row_label(record, k), fontsize=8)
-        for ax, name in zip(row_axes, [_GT, *names]):
+        for ax, name in zip(grid.panels[r], [_GT, *names]):
             title = f"|∇d| {name}" if r == 0 else None
             if name in mags:
                 mag, ok = mags[name]
                 image = show_map(ax, mag[k], ok[k], vmin=0.0, vmax=vmax, cmap=cmap, title=title)
             else:
                 show_missing(ax, title=title)
-        fig.colorbar(image, ax=row_axes, shrink=0.8, pad=0.01)  # the GT panel always sets `image`
-    _draw_histograms(fig.add_subplot(grid[len(rows), :]), list(per_record.values()), [_GT, *names], num_bins)
+        add_colorbar(fig, image, grid.colorbars[r, 0])  # the GT panel always sets `image`
+    _draw_histograms(grid.footer, list(per_record.values()), [_GT, *names], num_bins)
     return save_figure(fig, path)
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from z3d.eval.export import valid_depth
-from z3d.eval.figures._common import check_records, new_figure, save_figure, select_methods
+from z3d.eval.figures._common import check_records, new_figure, panel_grid, save_figure, select_methods
 from z3d.eval.metrics.pointcloud import depth_to_world_points
 from z3d.eval.records import PredictionRecord
 
@@ -71,6 +71,7 @@ def pointcloud_renders(
     pixels valid in the GT where its depth is finite and positive. Each cloud is subsampled to
     ``max_points`` with ``seed``. A row shares one view angle and one cube of axis limits
     (fitted to the GT points, or to all points without GT); points outside it are not drawn.
+    Each row is labelled with the sample id at its left; method names title the first row.
 
     Args:
         records: Saved predictions; the first ``max_rows`` are drawn.
@@ -103,6 +104,13 @@ def pointcloud_renders(
     rows = list(records[:max_rows])
     colours = colormaps["tab10"].colors
     fig = new_figure(num_rows=len(rows), num_cols=len(names), panel_size=panel_size, dpi=dpi)
+    grid = panel_grid(
+        fig,
+        row_labels=[record.sample_id for record in rows],
+        groups=[len(names)],
+        has_colorbars=False,
+        projection="3d",
+    )
     for r, record in enumerate(rows):
         gt_ok = valid_depth(record.gt_depth, record.gt_valid)  # [S_tgt, H, W]
         gt_points = _camera_points(record, record.gt_depth, gt_ok)  # [N, 3]
@@ -114,7 +122,7 @@ def pointcloud_renders(
         fitted = gt_points if len(gt_points) else np.concatenate([gt_points, *clouds.values()])  # [N, 3]
         centre, half = _cube_limits(fitted) if len(fitted) else (np.zeros(3), 1.0)
         for c, name in enumerate(names):
-            ax = fig.add_subplot(len(rows), len(names), r * len(names) + c + 1, projection="3d")
+            ax = grid.panels[r, c]
             # GT drawn larger and first, so it stays visible around a prediction that matches it.
             layers = ((gt_points, _GT_COLOUR, 2.5), (clouds.get(name), colours[c % len(colours)], 1.0))
             for points, colour, size in layers:
@@ -129,5 +137,6 @@ def pointcloud_renders(
             ax.set_zlim(centre[2] - half, centre[2] + half)
             ax.view_init(elev=elev, azim=azim)
             ax.set(xticklabels=[], yticklabels=[], zticklabels=[])
-            ax.set_title(f"{record.sample_id}: {name}" if c == 0 else name, fontsize=9)
+            if r == 0:
+                ax.set_title(name, fontsize=9)
     return save_figure(fig, path)

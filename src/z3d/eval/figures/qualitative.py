@@ -8,8 +8,10 @@ from pathlib import Path
 from z3d.eval.export import depth_range, valid_depth
 from z3d.eval.figures._common import (
     TargetSelection,
+    add_colorbar,
     check_records,
     new_figure,
+    panel_grid,
     row_label,
     save_figure,
     select_methods,
@@ -65,13 +67,13 @@ def qualitative_grid(
     names = select_methods(records, methods)
     rows = select_rows(records, max_rows=max_rows, targets=targets)
     fig = new_figure(num_rows=len(rows), num_cols=3 + len(names), panel_size=panel_size, dpi=dpi)
-    axes = fig.subplots(len(rows), 3 + len(names), squeeze=False)
+    grid = panel_grid(fig, row_labels=[row_label(record, k) for record, k in rows], groups=[3 + len(names)])
+    axes = grid.panels
     for r, (record, k) in enumerate(rows):
         first = r == 0
         gt_ok = valid_depth(record.gt_depth[k], record.gt_valid[k])  # [H, W]
         vmin, vmax = depth_range(record.gt_depth[k], gt_ok)
         show_rgb(axes[r, 0], record.source_images[0], title="source" if first else None)
-        axes[r, 0].set_ylabel(row_label(record, k), fontsize=8)
         show_rgb(axes[r, 1], record.target_images[k], title="target" if first else None)
         image = show_map(
             axes[r, 2],
@@ -91,5 +93,5 @@ def qualitative_grid(
             show_map(
                 axes[r, c], pred, gt_ok & valid_depth(pred), vmin=vmin, vmax=vmax, cmap=cmap, title=title
             )
-        fig.colorbar(image, ax=list(axes[r, 2:]), shrink=0.8, pad=0.01)
+        add_colorbar(fig, image, grid.colorbars[r, 0])
     return save_figure(fig, path)

@@ -10,8 +10,10 @@ import numpy as np
 from z3d.eval.export import depth_range, valid_depth
 from z3d.eval.figures._common import (
     TargetSelection,
+    add_colorbar,
     check_records,
     new_figure,
+    panel_grid,
     robust_max,
     row_label,
     save_figure,
@@ -74,7 +76,9 @@ def uncertainty_map(
         )
     rows = select_rows(with_std, max_rows=max_rows, targets=targets)
     fig = new_figure(num_rows=len(rows), num_cols=5, panel_size=panel_size, dpi=dpi)
-    axes = fig.subplots(len(rows), 5, squeeze=False)
+    # target, GT, mean | colorbar | std, error | colorbar
+    grid = panel_grid(fig, row_labels=[row_label(record, k) for record, k in rows], groups=[3, 2])
+    axes = grid.panels
     for r, (record, k) in enumerate(rows):
         titles = ("target", "GT", f"{method} mean", f"{method} std", "|error|") if r == 0 else (None,) * 5
         gt, mean, std = record.gt_depth[k], record.depth[method][k], record.std[method][k]  # [H, W] each
@@ -85,13 +89,12 @@ def uncertainty_map(
         vmin, vmax = depth_range(gt, gt_ok)
         spread_max = robust_max([error[pred_ok], std[std_ok]], percentile=98.0)
         show_rgb(axes[r, 0], record.target_images[k], title=titles[0])
-        axes[r, 0].set_ylabel(row_label(record, k), fontsize=8)
         depth_image = show_map(axes[r, 1], gt, gt_ok, vmin=vmin, vmax=vmax, cmap=cmap, title=titles[1])
         show_map(axes[r, 2], mean, pred_ok, vmin=vmin, vmax=vmax, cmap=cmap, title=titles[2])
         show_map(axes[r, 3], std, std_ok, vmin=0.0, vmax=spread_max, cmap=std_cmap, title=titles[3])
         spread_image = show_map(
             axes[r, 4], error, pred_ok, vmin=0.0, vmax=spread_max, cmap=std_cmap, title=titles[4]
         )
-        fig.colorbar(depth_image, ax=list(axes[r, 1:3]), shrink=0.8, pad=0.01)
-        fig.colorbar(spread_image, ax=list(axes[r, 3:]), shrink=0.8, pad=0.01)
+        add_colorbar(fig, depth_image, grid.colorbars[r, 0])
+        add_colorbar(fig, spread_image, grid.colorbars[r, 1])
     return save_figure(fig, path)

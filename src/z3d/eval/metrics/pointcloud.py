@@ -143,8 +143,22 @@ def _query_subset(points: np.ndarray, max_points: int | None, seed: int) -> np.n
     return points[np.sort(keep)]
 
 
+def _query_workers(workers: int | None) -> int:
+    """Threads for ``cKDTree.query``: ``workers`` when given (≥ 1), else torch's thread count."""
+    if workers is None:
+        return max(1, torch.get_num_threads())
+    if workers < 1:
+        raise ValueError(f"workers: must be >= 1, got {workers}")
+    return workers
+
+
 def accuracy_completion(
-    points_pred: ArrayLike, points_gt: ArrayLike, *, max_query_points: int | None = None, seed: int = 0
+    points_pred: ArrayLike,
+    points_gt: ArrayLike,
+    *,
+    max_query_points: int | None = None,
+    seed: int = 0,
+    workers: int | None = None,
 ) -> dict[str, float]:
     """Accuracy (pred → nearest GT) and Completion (GT → nearest pred), mean and median.
 
@@ -156,6 +170,8 @@ def accuracy_completion(
             still searched among *all* points of the other set, so both statistics stay
             unbiased estimates (nearest-neighbour queries off the surface are what is slow).
         seed: seed of that draw.
+        workers: threads of the nearest-neighbour queries (exact either way); None uses
+            torch's thread count, so ``--threads`` bounds this stage as it bounds the models.
 
     Returns:
         ``{ACC_MEAN, ACC_MEDIAN, COMP_MEAN, COMP_MEDIAN}`` as floats, in the points' units.
@@ -168,8 +184,9 @@ def accuracy_completion(
     """
     pred = _as_points(points_pred, field="points_pred")
     gt = _as_points(points_gt, field="points_gt")
-    acc, _ = cKDTree(gt).query(_query_subset(pred, max_query_points, seed))  # [N']
-    comp, _ = cKDTree(pred).query(_query_subset(gt, max_query_points, seed + 1))  # [M']
+    workers = _query_workers(workers)
+    acc, _ = cKDTree(gt).query(_query_subset(pred, max_query_points, seed), workers=workers)  # [N']
+    comp, _ = cKDTree(pred).query(_query_subset(gt, max_query_points, seed + 1), workers=workers)  # [M']
     return {
         ACC_MEAN: float(np.mean(acc)),
         ACC_MEDIAN: float(np.median(acc)),
@@ -231,9 +248,12 @@ def icp_point_to_point(
     src = _as_points(points_source, field="points_source")
     dst = _as_points(points_target, field="points_target")
     tree = cKDTree(dst)
+    workers = _query_workers(None)
 
     def pairs(T: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
-        dist, idx = tree.query(_apply(T, src), distance_upper_bound=max_correspondence_distance)
+        dist, idx = tree.query(
+            _apply(T, src), distance_upper_bound=max_correspondence_distance, workers=workers
+        )
         ok = np.isfinite(dist)  # beyond the bound cKDTree returns inf
         rmse = float(np.sqrt(np.mean(dist[ok] ** 2))) if ok.any() else 0.0
         return ok, idx, float(ok.mean()), rmse
