@@ -14,7 +14,8 @@
 # rays_prior, pose12, rays, rays_warp), features_2to4_1600, z3d_rays_s1, z3d_rays_s2, z3d_warp_s1;
 # the objective's (decoded-depth loss): features_more_1to1, z3d_objective_ablation; the output's
 # (velocity or clean tokens): z3d_prediction_ablation, z3d_residual_abl_s2,
-# z3d_residual_s1, z3d_residual_s2; more rooms: world_600, features_1to1_600, z3d_residual600_s1;
+# z3d_residual_s1, z3d_residual_s2; edges: z3d_grad_ablation; more rooms: world_600, features_1to1_600,
+# z3d_residual600_s1, z3d_residual600_s2, z3d_residual600_s1_ema99;
 # the shipped Z3D: features_1to1, z3d_prediction_ablation, features_2to4_1600, z3d_residual_abl_s2;
 # the one shipped before it: features_1to1, features_2to4_1600, z3d_warp_s1, z3d_warp_s2; follow-ups: dd_s1_long,
 # dd_s2_long, z3d_warp_dl10_s1, z3d_warp_dl10_s2.
@@ -167,12 +168,20 @@ step_z3d_prediction_ablation() {
 # trained longer at stage 1 (1500 steps with the loss).
 RESIDUAL=(--set model.dit.prediction=sample --set model.dit.warp_residual=true)
 step_z3d_residual_abl_s2() { warp_s2 residual_abl_s2 abl_warp_residual_dl10 "${RESIDUAL[@]}"; }
-residual_s1() { # NAME DATA CACHE: the residual arm's recipe for 1500 steps, EMA 0.998 (the preset's)
-  train "$R/$1" z3d train z3d --config toy --stage 1 --backbone "$BB" --data "$2" \
-    --features "$3" --out "$R/$1" --threads 1 \
+# The decoded depth's edges: the residual arm with the gradient-matching term of the decoded
+# log-depth residual (depth_grad_loss_weight) beside its L1.
+step_z3d_grad_ablation() {
+  abl_warp abl_warp_residual_dl10_g10 --set depth_loss_weight=10.0 --set depth_grad_loss_weight=10.0 "${RESIDUAL[@]}"
+  abl_warp abl_warp_residual_dl10_g100 --set depth_loss_weight=10.0 --set depth_grad_loss_weight=100.0 "${RESIDUAL[@]}"
+}
+residual_s1() { # NAME DATA CACHE [--set ...]: the residual arm's recipe for 1500 steps, EMA 0.998 (the preset's)
+  local name=$1 data=$2 cache=$3
+  shift 3
+  train "$R/$name" z3d train z3d --config toy --stage 1 --backbone "$BB" --data "$data" \
+    --features "$cache" --out "$R/$name" --threads 1 \
     --set data.val_features="$C/toy_1to1_test" --set train.seed=0 --set train.steps=1500 \
     --set train.val_every=500 --set train.ckpt_every=100 --set model.dit.camera_conditioning=rays_warp \
-    --set depth_loss_weight=10.0 "${RESIDUAL[@]}"
+    --set depth_loss_weight=10.0 "${RESIDUAL[@]}" "$@"
 }
 step_z3d_residual_s1() { residual_s1 residual_s1 "$D" "$C/toy_1to1_train"; }
 # More rooms against over-fitting: the same 1500 steps on 600 train rooms, D's 200 (linked) and
@@ -196,6 +205,11 @@ step_features_1to1_600() {
     --out "$C/toy_1to1_train_600" ${BF16:+--bf16} --batch-size 16
 }
 step_z3d_residual600_s1() { residual_s1 residual600_s1 "$D600" "$C/toy_1to1_train_600"; }
+step_z3d_residual600_s2() { warp_s2 residual600_s2 residual600_s1 "${RESIDUAL[@]}"; }
+# The 400-step arm's EMA (0.99) for the 1500 steps: is the longer run worse for its EMA?
+step_z3d_residual600_s1_ema99() {
+  residual_s1 residual600_s1_ema99 "$D600" "$C/toy_1to1_train_600" --set train.ema_decay=0.99
+}
 step_z3d_residual_s2() { warp_s2 residual_s2 residual_s1 "${RESIDUAL[@]}"; }
 # The shipped Z3D: z3d_warp_s1 (3000 rays_warp steps), then 600 stage-2 steps from the 1600-sample
 # 2->4 cache with the decoded-depth loss at weight 10.

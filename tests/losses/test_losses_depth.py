@@ -116,3 +116,21 @@ def test_raises():
         depth_loss(ok, ok, ok, valid.float(), config=cfg)
     with pytest.raises(ValueError, match="alpha"):
         ConfidenceLossConfig(alpha=-1.0)
+
+
+def test_multiscale_gradient_l1_hand_computed_and_scale_free():
+    from z3d.losses import multiscale_gradient_l1
+
+    # A ramp of slope 1 along W: |∇r| is 1 on the 16 x 15 column pairs, 0 on the 15 x 16 row
+    # pairs, so 0.5 at full resolution; average-pooled by 2 (4) the slope is 2 (4): 1 (2).
+    ramp = torch.arange(16.0).repeat(16, 1)[None, None]  # [1, 1, 16, 16]
+    assert float(multiscale_gradient_l1(ramp, scales=(1,))) == pytest.approx(0.5)
+    assert float(multiscale_gradient_l1(ramp)) == pytest.approx((0.5 + 1.0 + 2.0) / 3)
+    # A constant offset of the log-depth residual (a global depth scale) costs nothing.
+    assert float(multiscale_gradient_l1(torch.full((2, 3, 8, 8), 0.7))) == 0.0
+    assert float(multiscale_gradient_l1(ramp + 5.0)) == pytest.approx(float(multiscale_gradient_l1(ramp)))
+    r = torch.randn(2, 1, 8, 8, requires_grad=True)
+    multiscale_gradient_l1(r).backward()
+    assert r.grad is not None and float(r.grad.abs().sum()) > 0
+    with pytest.raises(ValueError, match="scales"):
+        multiscale_gradient_l1(ramp, scales=(0,))

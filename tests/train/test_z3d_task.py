@@ -420,6 +420,16 @@ def test_depth_loss_weight_adds_the_decoded_depth_term(toy, tmp_path):
         replace(config, depth_loss_weight=-1.0)
 
 
+def test_depth_grad_loss_weight_adds_the_gradient_matching_term(toy, tmp_path):
+    plain = run_z3d_training(_config(toy, steps=2), out_dir=tmp_path / "plain", cpu=True)
+    config = replace(_config(toy, steps=2), depth_grad_loss_weight=1.0)
+    with_grad = run_z3d_training(config, out_dir=tmp_path / "grad", cpu=True)
+    # the same first batch: the velocity MSE plus a positive gradient term of the decoded residual
+    assert _losses(with_grad.history)[0] > _losses(plain.history)[0] + 1e-5
+    with pytest.raises(ValueError, match="depth_grad_loss_weight"):
+        replace(config, depth_grad_loss_weight=-1.0)
+
+
 def test_extra_feature_caches_are_appended_in_order(toy, tmp_path):
     from z3d.train.features import FeatureCaches
 

@@ -4,7 +4,12 @@ Each loss returns ``(total, details)`` with its weights and options in a frozen 
 """
 
 from z3d.losses.camera import CameraLossConfig, camera_loss
-from z3d.losses.depth import ConfidenceLossConfig, confidence_regression_loss, depth_loss
+from z3d.losses.depth import (
+    ConfidenceLossConfig,
+    confidence_regression_loss,
+    depth_loss,
+    multiscale_gradient_l1,
+)
 from z3d.losses.points import point_loss
 
 __all__ = [
@@ -13,5 +18,6 @@ __all__ = [
     "camera_loss",
     "confidence_regression_loss",
     "depth_loss",
+    "multiscale_gradient_l1",
     "point_loss",
 ]

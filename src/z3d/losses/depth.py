@@ -14,13 +14,15 @@ confidence trades the residual against ``−α log Σ``: on pixels it cannot fit
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 
 from z3d.utils.shapes import check_shapes
 
-__all__ = ["ConfidenceLossConfig", "confidence_regression_loss", "depth_loss"]
+__all__ = ["ConfidenceLossConfig", "confidence_regression_loss", "depth_loss", "multiscale_gradient_l1"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -174,3 +176,31 @@ def depth_loss(
     return confidence_regression_loss(
         depth[..., None], gt_depth[..., None], conf, valid, config=config, name="depth"
     )
+
+
+def multiscale_gradient_l1(residual: torch.Tensor, *, scales: Sequence[int] = (1, 2, 4)) -> torch.Tensor:
+    """Mean over ``scales`` of the mean ``|∇r|`` of a residual map, average-pooled to each scale.
+
+    On a log-depth residual ``r = log d̂ − log d`` this is the gradient-matching term of MiDaS
+    (Ranftl et al. 2020) without its mask: ``∇ log d̂ − ∇ log d``, zero for any global depth
+    scale, so it penalises edges that are missing or misplaced rather than a wrong scale.
+
+    Args:
+        residual: the residual maps.
+        scales: average-pooling factors (1: full resolution); a scale that leaves fewer than
+            2 pixels along both axes adds a zero term.
+
+    Shapes:
+        residual [..., H, W] -> scalar.
+    """
+    if not scales or min(scales) < 1:
+        raise ValueError(f"scales: need positive pooling factors, got {tuple(scales)}")
+    height, width = residual.shape[-2:]
+    flat = residual.reshape(-1, 1, height, width)  # [N, 1, H, W]
+    terms = []
+    for scale in scales:
+        pooled = flat if scale == 1 else F.avg_pool2d(flat, scale)  # [N, 1, H/s, W/s]
+        maps = pooled[:, 0, :, :, None]  # [N, h, w, 1]
+        ones = torch.ones(maps.shape[:-1], dtype=maps.dtype, device=maps.device)
+        terms.append(_gradient_term(maps, ones, ones.bool()))
+    return torch.stack(terms).mean()

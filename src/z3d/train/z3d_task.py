@@ -32,6 +32,7 @@ from torch.utils.data import Dataset
 
 from z3d.backbones.base import fill_taps
 from z3d.diffusion.dit import dit_tiny, dit_vggt_1b
+from z3d.losses import multiscale_gradient_l1
 from z3d.model import Z3DConfig, Z3DModel, relative_pose12
 from z3d.train.features import (
     CachedFeatures,
@@ -104,6 +105,9 @@ class Z3DTrainConfig:
         recalibrate_on_init: recalibrate instead of keeping ``init``'s statistics.
         depth_loss_weight: weight of :func:`decoded_depth_loss` beside the velocity MSE
             (0, the paper's objective: the velocity MSE alone).
+        depth_grad_loss_weight: weight of the gradient-matching term of the same decoded
+            log-depth residual (:func:`z3d.losses.multiscale_gradient_l1`, scales 1, 2, 4):
+            missing or blurred edges cost there what a global offset does not (0: off).
     """
 
     stage: Literal[1, 2] = 1
@@ -116,12 +120,12 @@ class Z3DTrainConfig:
     calibration_samples: int = 64
     recalibrate_on_init: bool = False
     depth_loss_weight: float = 0.0
+    depth_grad_loss_weight: float = 0.0
 
     def __post_init__(self) -> None:
-        if not self.depth_loss_weight >= 0:
-            raise ValueError(
-                f"Z3DTrainConfig.depth_loss_weight: must be >= 0, got {self.depth_loss_weight!r}"
-            )
+        for name in ("depth_loss_weight", "depth_grad_loss_weight"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"Z3DTrainConfig.{name}: must be >= 0, got {getattr(self, name)!r}")
         if self.stage not in (1, 2):
             raise ValueError(f"Z3DTrainConfig.stage: must be 1 or 2, got {self.stage!r}")
         if self.calibration_samples < 1:
@@ -236,7 +240,7 @@ class Z3DBatch:
     source_depth: torch.Tensor | None = None
 
 
-def decoded_depth_loss(
+def decoded_log_depth_residual(
     model: Z3DModel,
     x0_hat: torch.Tensor,
     x0_tokens: torch.Tensor,
@@ -244,16 +248,16 @@ def decoded_depth_loss(
     grid: tuple[int, int],
     sources: Sequence[torch.Tensor],
 ) -> torch.Tensor:
-    """Mean |log d̂ − log d| of the depths the frozen DPT head decodes from the estimated and the true tokens.
+    """log d̂ − log d: the frozen DPT head's depths of the estimated and of the true tokens.
 
-    ``x0_hat`` is the clean estimate the velocity prediction implies (standardised, with
-    gradients); the reference is the head's depth of the true target tokens, what perfect
-    tokens would give, so the loss measures the tokens in the units the evaluation scores.
-    The gradient reaches the denoiser through the frozen head.
+    ``x0_hat`` is the clean estimate the prediction implies (standardised, with gradients);
+    the reference is the head's depth of the true target tokens, what perfect tokens would
+    give, so the residual measures the tokens in the units the evaluation scores. The gradient
+    reaches the denoiser through the frozen head.
 
     Shapes:
         x0_hat [B, S_tgt, P, C] (standardised), x0_tokens [B, S_tgt, P, C] (raw), sources L x
-        [B, S_src, P, C] -> scalar.
+        [B, S_src, P, C] -> [B, S_tgt, H, W].
     """
     target_tap, num_taps = model.backbone.target_tap, len(model.backbone.tap_layers)
 
@@ -266,7 +270,23 @@ def decoded_depth_loss(
     with torch.no_grad():
         reference = depth_of(x0_tokens.float()).clamp(min=1e-6).log()
     estimate = depth_of(model.standardizer.denormalize(x0_hat)).clamp(min=1e-6).log()
-    return torch.mean(torch.abs(estimate - reference))
+    return estimate - reference
+
+
+def decoded_depth_loss(
+    model: Z3DModel,
+    x0_hat: torch.Tensor,
+    x0_tokens: torch.Tensor,
+    *,
+    grid: tuple[int, int],
+    sources: Sequence[torch.Tensor],
+) -> torch.Tensor:
+    """Mean |log d̂ − log d| of :func:`decoded_log_depth_residual` (the same arguments).
+
+    Shapes:
+        x0_hat [B, S_tgt, P, C], x0_tokens [B, S_tgt, P, C], sources L x [B, S_src, P, C] -> scalar.
+    """
+    return decoded_log_depth_residual(model, x0_hat, x0_tokens, grid=grid, sources=sources).abs().mean()
 
 
 class Z3DTrainModule(nn.Module):
@@ -275,12 +295,15 @@ class Z3DTrainModule(nn.Module):
     ``forward`` goes through this module so that DDP sees every training forward.
     """
 
-    def __init__(self, model: Z3DModel, *, depth_loss_weight: float = 0.0) -> None:
+    def __init__(
+        self, model: Z3DModel, *, depth_loss_weight: float = 0.0, depth_grad_loss_weight: float = 0.0
+    ) -> None:
         super().__init__()
         self.denoiser = model.denoiser
         self.standardizer = model.standardizer
         self._outside = Outside(model)
         self.depth_loss_weight = float(depth_loss_weight)
+        self.depth_grad_loss_weight = float(depth_grad_loss_weight)
 
     @property
     def z3d(self) -> Z3DModel:
@@ -305,7 +328,7 @@ class Z3DTrainModule(nn.Module):
             batch.depth_scale.to(device),
         )  # [B, S_tgt, 12]
         tgt_geo, src_geo = self._camera_geometry(batch, taps, grid)
-        with_depth = self.depth_loss_weight > 0
+        with_depth = self.depth_loss_weight > 0 or self.depth_grad_loss_weight > 0
         out = z3d.flow_loss(
             list(taps), tokens, pose12, grid=grid, generators=generators,
             target_geometry=None if tgt_geo is None else tgt_geo.to(device),
@@ -314,8 +337,15 @@ class Z3DTrainModule(nn.Module):
         if not with_depth:
             return out
         flow_mse, x0_hat, _ = out
-        depth_l1 = decoded_depth_loss(z3d, x0_hat, tokens, grid=grid, sources=taps)
-        return flow_mse + self.depth_loss_weight * depth_l1
+        residual = decoded_log_depth_residual(
+            z3d, x0_hat, tokens, grid=grid, sources=taps
+        )  # [B, S_tgt, H, W]
+        loss = flow_mse
+        if self.depth_loss_weight > 0:
+            loss = loss + self.depth_loss_weight * residual.abs().mean()
+        if self.depth_grad_loss_weight > 0:
+            loss = loss + self.depth_grad_loss_weight * multiscale_gradient_l1(residual)
+        return loss
 
     def _camera_geometry(self, batch: Z3DBatch, taps, grid):
         """The per-token camera features of the run's conditioning (none for ``pose12``)."""
@@ -396,7 +426,9 @@ class Z3DTask(FrozenBackboneTask):
             load_z3d_weights(model, init_dir / WEIGHTS_NAME)
         if self._calibrate_enabled and (not has_init or cfg.recalibrate_on_init):
             self.calibrate(model)
-        return Z3DTrainModule(model, depth_loss_weight=cfg.depth_loss_weight)
+        return Z3DTrainModule(
+            model, depth_loss_weight=cfg.depth_loss_weight, depth_grad_loss_weight=cfg.depth_grad_loss_weight
+        )
 
     def train_dataset(self) -> Dataset:
         if self._train_set is None:
