@@ -393,7 +393,10 @@ def test_train_command_wiring(toy, tmp_path):
 
 # -- the decoded-depth loss and several caches --------------------------------------------------
 def test_decoded_depth_loss_is_zero_at_the_true_tokens_and_reaches_the_denoiser(toy):
-    from z3d.train.z3d_task import decoded_depth_loss
+    from z3d.train.z3d_task import decoded_log_depth_residual
+
+    def decoded_depth_loss(*args, **kwargs):
+        return decoded_log_depth_residual(*args, **kwargs).abs().mean()
 
     task = Z3DTask(_config(toy), device="cpu")
     model = task.build_model().z3d
@@ -410,24 +413,16 @@ def test_decoded_depth_loss_is_zero_at_the_true_tokens_and_reaches_the_denoiser(
     assert off.grad is not None and float(off.grad.abs().sum()) > 0
 
 
-def test_depth_loss_weight_adds_the_decoded_depth_term(toy, tmp_path):
+@pytest.mark.parametrize("weight", ["depth_loss_weight", "depth_grad_loss_weight"])
+def test_decoded_depth_terms_add_to_the_loss(toy, tmp_path, weight):
+    """The L1 and the gradient-matching term of the decoded log-depth residual each add to the loss."""
     plain = run_z3d_training(_config(toy, steps=2), out_dir=tmp_path / "plain", cpu=True)
-    config = replace(_config(toy, steps=2), depth_loss_weight=1.0)
-    with_depth = run_z3d_training(config, out_dir=tmp_path / "depth", cpu=True)
+    config = replace(_config(toy, steps=2), **{weight: 1.0})
+    with_term = run_z3d_training(config, out_dir=tmp_path / "term", cpu=True)
     # same init, batch, σ and noise at step 1: the total is the velocity MSE plus a positive term
-    assert _losses(with_depth.history)[0] > _losses(plain.history)[0] + 1e-4
-    with pytest.raises(ValueError, match="depth_loss_weight"):
-        replace(config, depth_loss_weight=-1.0)
-
-
-def test_depth_grad_loss_weight_adds_the_gradient_matching_term(toy, tmp_path):
-    plain = run_z3d_training(_config(toy, steps=2), out_dir=tmp_path / "plain", cpu=True)
-    config = replace(_config(toy, steps=2), depth_grad_loss_weight=1.0)
-    with_grad = run_z3d_training(config, out_dir=tmp_path / "grad", cpu=True)
-    # the same first batch: the velocity MSE plus a positive gradient term of the decoded residual
-    assert _losses(with_grad.history)[0] > _losses(plain.history)[0] + 1e-5
-    with pytest.raises(ValueError, match="depth_grad_loss_weight"):
-        replace(config, depth_grad_loss_weight=-1.0)
+    assert _losses(with_term.history)[0] > _losses(plain.history)[0] + 1e-5
+    with pytest.raises(ValueError, match=weight):
+        replace(config, **{weight: -1.0})
 
 
 def test_extra_feature_caches_are_appended_in_order(toy, tmp_path):

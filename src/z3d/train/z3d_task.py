@@ -103,8 +103,8 @@ class Z3DTrainConfig:
             per-device batch x processes x accumulation equals it (DECISIONS §8).
         calibration_samples: training samples whose target tokens set the standardiser.
         recalibrate_on_init: recalibrate instead of keeping ``init``'s statistics.
-        depth_loss_weight: weight of :func:`decoded_depth_loss` beside the velocity MSE
-            (0, the paper's objective: the velocity MSE alone).
+        depth_loss_weight: weight of the mean absolute :func:`decoded_log_depth_residual`
+            beside the velocity MSE (0, the paper's objective: the velocity MSE alone).
         depth_grad_loss_weight: weight of the gradient-matching term of the same decoded
             log-depth residual (:func:`z3d.losses.multiscale_gradient_l1`, scales 1, 2, 4):
             missing or blurred edges cost there what a global offset does not (0: off).
@@ -271,22 +271,6 @@ def decoded_log_depth_residual(
         reference = depth_of(x0_tokens.float()).clamp(min=1e-6).log()
     estimate = depth_of(model.standardizer.denormalize(x0_hat)).clamp(min=1e-6).log()
     return estimate - reference
-
-
-def decoded_depth_loss(
-    model: Z3DModel,
-    x0_hat: torch.Tensor,
-    x0_tokens: torch.Tensor,
-    *,
-    grid: tuple[int, int],
-    sources: Sequence[torch.Tensor],
-) -> torch.Tensor:
-    """Mean |log d̂ − log d| of :func:`decoded_log_depth_residual` (the same arguments).
-
-    Shapes:
-        x0_hat [B, S_tgt, P, C], x0_tokens [B, S_tgt, P, C], sources L x [B, S_src, P, C] -> scalar.
-    """
-    return decoded_log_depth_residual(model, x0_hat, x0_tokens, grid=grid, sources=sources).abs().mean()
 
 
 class Z3DTrainModule(nn.Module):
