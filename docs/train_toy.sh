@@ -14,7 +14,7 @@
 # rays_prior, pose12, rays, rays_warp), features_2to4_1600, z3d_rays_s1, z3d_rays_s2, z3d_warp_s1;
 # the objective's (decoded-depth loss): features_more_1to1, z3d_objective_ablation; the output's
 # (velocity or clean tokens): z3d_prediction_ablation, z3d_residual_abl_s2,
-# z3d_residual_s1, z3d_residual_s2; edges: z3d_grad_ablation; more rooms: world_600, features_1to1_600,
+# z3d_residual_s1, z3d_residual_s2, z3d_residual_seed1; edges: z3d_grad_ablation; more rooms: world_600, features_1to1_600,
 # z3d_residual600_s1, z3d_residual600_s2, z3d_residual600_s1_ema99;
 # the shipped Z3D: features_1to1, z3d_prediction_ablation, features_2to4_1600, z3d_residual_abl_s2;
 # the one shipped before it: features_1to1, features_2to4_1600, z3d_warp_s1, z3d_warp_s2; follow-ups: dd_s1_long,
@@ -168,6 +168,10 @@ step_z3d_prediction_ablation() {
 # trained longer at stage 1 (1500 steps with the loss).
 RESIDUAL=(--set model.dit.prediction=sample --set model.dit.warp_residual=true)
 step_z3d_residual_abl_s2() { warp_s2 residual_abl_s2 abl_warp_residual_dl10 "${RESIDUAL[@]}"; }
+# The shipped stage 1 with another training seed: how much of a difference between arms is the seed's.
+step_z3d_residual_seed1() {
+  abl_warp abl_warp_residual_dl10_seed1 --set depth_loss_weight=10.0 --set train.seed=1 "${RESIDUAL[@]}"
+}
 # The decoded depth's edges: the residual arm with the gradient-matching term of the decoded
 # log-depth residual (depth_grad_loss_weight) beside its L1.
 step_z3d_grad_ablation() {
