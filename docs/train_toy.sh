@@ -18,7 +18,8 @@
 # z3d_residual600_s1, z3d_residual600_s2, z3d_residual600_s1_ema99;
 # the shipped Z3D: features_1to1, z3d_prediction_ablation, features_2to4_1600, z3d_residual_abl_s2;
 # the one shipped before it: features_1to1, features_2to4_1600, z3d_warp_s1, z3d_warp_s2; follow-ups: dd_s1_long,
-# dd_s2_long, z3d_warp_dl10_s1, z3d_warp_dl10_s2.
+# dd_s2_long, z3d_warp_dl10_s1, z3d_warp_dl10_s2; chosen on validation rooms: world_val, world_600,
+# features_1to1_600_6400, z3d_regularisation; DD with the rays: dd_rays_s1, dd_rays_s2.
 # BF16=1 encodes the caches under bf16 autocast (only where the CPU has AMX; fp32 elsewhere).
 # Re-runnable: a finished run (OUT/model/config.json) is skipped, a begun one (a non-empty OUT)
 # resumes from its last checkpoint (from step 0 when it has none: `z3d train` refuses a non-empty
@@ -245,6 +246,46 @@ step_z3d_warp_dl10_s1() {
     --set depth_loss_weight=10.0
 }
 step_z3d_warp_dl10_s2() { warp_s2 warp_dl10_s2 warp_dl10_s1; }
+
+# Validation rooms (docs/models.md#choosing-on-validation-rooms): 20 rooms made as the test split is
+# (the in-domain furniture) with another seed, in DV (default data/toy112_val, beside D); the
+# arms below are chosen on them, the test and ood splits only score the choice.
+DV=${DV:-data/toy112_val}
+step_world_val() {
+  if [[ ! -f $DV/.world_done ]]; then
+    mkdir -p "$DV"
+    timed world_val z3d world generate --out "$DV" --scenes 20 --views 24 --res 112 --seed 3000 --split test --workers 1
+    timed mine_val z3d data mine --root "$DV"
+    touch "$DV/.world_done"
+  fi
+}
+# Against over-fitting, the shipped stage 1 (abl_warp_residual_dl10) and three variants of it at
+# 400 steps or fewer: half the steps, half the learning rate, and 600 rooms seen once each (a
+# 6400-sample cache of random 1->1 sequences of D600: 400 steps x 16 are one epoch of it).
+step_features_1to1_600_6400() {
+  [[ -f $C/toy_1to1_train_600_6400/index.json ]] && { echo "skip cache 1to1 600 6400 (finished)"; return; }
+  timed features_1to1_600_6400 z3d features --backbone "$BB" --data "$D600" --split train --setting 1to1 \
+    --length 6400 --out "$C/toy_1to1_train_600_6400" ${BF16:+--bf16} --batch-size 16
+}
+step_z3d_regularisation() {
+  abl_warp s1_steps200 --set depth_loss_weight=10.0 --set train.steps=200 --set train.val_every=100 "${RESIDUAL[@]}"
+  abl_warp s1_lr1e4 --set depth_loss_weight=10.0 --set train.optim.lr=1e-4 "${RESIDUAL[@]}"
+  train "$R/s1_rooms600" z3d train z3d --config toy --stage 1 --backbone "$BB" --data "$D600" \
+    --features "$C/toy_1to1_train_600_6400" --out "$R/s1_rooms600" --threads 1 \
+    --set data.val_features="$C/toy_1to1_test" --set train.seed=0 --set train.steps=400 \
+    --set train.val_every=200 --set train.ckpt_every=100 --set train.ema_decay=0.99 \
+    --set model.dit.camera_conditioning=rays_warp --set depth_loss_weight=10.0 "${RESIDUAL[@]}"
+}
+# DD with Z3D's non-Z3D-specific camera conditioning (rays + the reprojected source depth), the
+# shipped DD's steps (2000 + 600).
+step_dd_rays_s1() {
+  train "$R/dd_rays_s1" z3d train dd --data "$D" --backbone "$BB" --out "$R/dd_rays_s1" --threads 1 --steps 2000 \
+    --set model.dit.camera_conditioning=rays_prior --set train.ckpt_every=100
+}
+step_dd_rays_s2() {
+  train "$R/dd_rays_s2" z3d train dd --preset dd_toy_2to4 --data "$D" --backbone "$BB" --init "$R/dd_rays_s1/model" \
+    --out "$R/dd_rays_s2" --threads 1 --steps 600 --set model.dit.camera_conditioning=rays_prior --set train.ckpt_every=100
+}
 
 # LVSM does not use the 3DFM (it renders RGB; the 3DFM reads its output at evaluation).
 step_lvsm() {

@@ -139,3 +139,24 @@ def test_more_rooms_steps_link_render_cache_and_train(env: dict[str, str], tmp_p
     Path(env["Z3D_CALLS"]).unlink()
     result, calls = _run(env, "world_600")  # rendered once
     assert result.returncode == 0 and calls == []
+
+
+def test_validation_rooms_regularisation_arms_and_ray_dd(env: dict[str, str], tmp_path: Path) -> None:
+    """world_val renders the validation rooms once; the arms vary one thing each; DD gets the rays."""
+    env = {**env, "D600": str(tmp_path / "data600"), "DV": str(tmp_path / "val")}
+    result, calls = _run(env, "world_val", "z3d_regularisation", "dd_rays_s1", "dd_rays_s2")
+    assert result.returncode == 0, result.stderr
+    world, mine, steps200, lr, rooms, dd1, dd2 = calls
+    assert world.startswith("world generate") and "--seed 3000" in world and "--split test" in world
+    assert mine == f"data mine --root {env['DV']}"
+    arms = (steps200, lr, rooms)
+    assert all("model.dit.warp_residual=true" in c and "depth_loss_weight=10.0" in c for c in arms)
+    assert "train.steps=200" in steps200 and "train.steps=200" not in lr + rooms
+    assert "train.optim.lr=1e-4" in lr and "train.optim.lr" not in steps200 + rooms
+    assert f"--data {env['D600']}" in rooms and "toy_1to1_train_600_6400" in rooms
+    assert "camera_conditioning=rays_prior" in dd1 and "--steps 2000" in dd1
+    assert "--preset dd_toy_2to4" in dd2 and f"--init {env['R']}/dd_rays_s1/model" in dd2
+    assert "camera_conditioning=rays_prior" in dd2
+    Path(env["Z3D_CALLS"]).unlink()
+    result, calls = _run(env, "world_val")  # rendered once
+    assert result.returncode == 0 and calls == []

@@ -82,6 +82,59 @@ def relative_pose12(
     return pose.float()  # [B, S_tgt, 12]
 
 
+def ray_conditioning(
+    dit: DiTConfig,
+    *,
+    patch_size: int,
+    cam_from_world_src: torch.Tensor,
+    K_src: torch.Tensor,
+    cam_from_world_tgt: torch.Tensor,
+    K_tgt: torch.Tensor,
+    pose_scale: torch.Tensor,
+    grid: tuple[int, int],
+    source_depth: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """The per-token rays (and, from ``"rays_prior"`` on, the reprojection prior) of a ray conditioning.
+
+    What every denoiser over a patch grid can be given, whatever its tokens are (Z3D's 3DFM
+    tokens, DD's depth patches): each target token's and source token's patch-centre Plücker
+    ray in source 0's frame with translations divided by ``pose_scale`` (as the 12-d pose),
+    and for ``"rays_prior"`` / ``"rays_warp"`` the sources' depth reprojected into every
+    target patch, rescaled so that source 0's median is 1 (the reprojection baseline's
+    scaling, DECISIONS §5), with its coverage.
+
+    Returns:
+        ``(target features, source rays, reprojected target depth or None)``; the target
+        features are the rays, then the prior when the conditioning has one.
+
+    Shapes:
+        cam_from_world_src [B, S_src, 4, 4], K_src [B, S_src, 3, 3], cam_from_world_tgt
+        [B, S_tgt, 4, 4], K_tgt [B, S_tgt, 3, 3], pose_scale [B], source_depth [B, S_src, H, W]
+        -> [B, S_tgt, P, 6 (+ prior)], [B, S_src, P, 6], [B, S_tgt, H, W].
+    """
+    if dit.camera_conditioning == "pose12":
+        raise ValueError("ray_conditioning: camera_conditioning='pose12' has no per-token rays")
+    inv_scale = 1.0 / pose_scale.double()
+    ref = cam_from_world_src[:, 0]
+    rays = dict(grid=grid, patch_size=patch_size, translation_scale=inv_scale)
+    tgt_rays = patch_plucker_rays(cam_from_world_tgt, K_tgt, ref, **rays)  # [B, S_tgt, P, 6]
+    src_rays = patch_plucker_rays(cam_from_world_src, K_src, ref, **rays)  # [B, S_src, P, 6]
+    if dit.camera_conditioning == "rays":
+        return tgt_rays, src_rays, None
+    if source_depth is None:
+        raise ValueError(
+            f"source_depth: camera_conditioning={dit.camera_conditioning!r} needs the source depth"
+        )
+    median0 = source_depth_scale(source_depth.float(), source_depth > 0)  # [B]
+    depth_n = source_depth.float() / median0[:, None, None, None]  # source 0's median = 1
+    depth_tgt = reprojected_depth(
+        depth_n, K_src, cam_from_world_src, K_tgt, cam_from_world_tgt, translation_scale=inv_scale
+    )  # [B, S_tgt, H, W]
+    prior = reprojection_prior(depth_tgt, grid=grid, patch_size=patch_size, cells=dit.prior_cells)
+    target = torch.cat([tgt_rays, prior.to(tgt_rays.device)], dim=-1)  # [B, S_tgt, P, 6 + prior]
+    return target, src_rays, depth_tgt
+
+
 @torch.no_grad()
 def encode_source_tokens(
     backbone: TokenBackbone, src_images: torch.Tensor
@@ -174,22 +227,12 @@ class Z3DModel(FrozenEncoderFlowModel):
         if dit.camera_conditioning == "pose12":
             return None, None
         patch = self.backbone.patch_size
+        target, src_rays, depth_tgt = ray_conditioning(
+            dit, patch_size=patch, cam_from_world_src=cam_from_world_src, K_src=K_src,
+            cam_from_world_tgt=cam_from_world_tgt, K_tgt=K_tgt, pose_scale=pose_scale, grid=grid,
+            source_depth=source_depth,
+        )  # fmt: skip
         inv_scale = 1.0 / pose_scale.double()
-        ref = cam_from_world_src[:, 0]
-        rays = dict(grid=grid, patch_size=patch, translation_scale=inv_scale)
-        tgt_rays = patch_plucker_rays(cam_from_world_tgt, K_tgt, ref, **rays)  # [B, S_tgt, P, 6]
-        src_rays = patch_plucker_rays(cam_from_world_src, K_src, ref, **rays)  # [B, S_src, P, 6]
-        if dit.camera_conditioning == "rays":
-            return tgt_rays, src_rays
-        if source_depth is None:
-            raise ValueError("source_depth: camera_conditioning='rays_prior' needs the 3DFM's source depth")
-        median0 = source_depth_scale(source_depth.float(), source_depth > 0)  # [B]
-        depth_n = source_depth.float() / median0[:, None, None, None]  # source 0's median = 1
-        depth_tgt = reprojected_depth(
-            depth_n, K_src, cam_from_world_src, K_tgt, cam_from_world_tgt, translation_scale=inv_scale
-        )  # [B, S_tgt, H, W]
-        prior = reprojection_prior(depth_tgt, grid=grid, patch_size=patch, cells=dit.prior_cells)
-        target = torch.cat([tgt_rays, prior.to(tgt_rays.device)], dim=-1)  # [B, S_tgt, P, 6 + prior]
         if dit.camera_conditioning == "rays_warp":
             if source_taps is None:
                 raise ValueError("source_taps: camera_conditioning='rays_warp' needs the source tokens")

@@ -237,3 +237,82 @@ def test_config_roundtrip(backbone: VGGT, tmp_path) -> None:
         load_depth_diffusion(tmp_path / "dd")  # none recorded, none given
     with pytest.raises(FileNotFoundError, match="config.json"):
         load_depth_diffusion(tmp_path / "missing", backbone=backbone)
+
+
+# -- camera conditioning ------------------------------------------------------------------------
+def _ray_model(backbone: VGGT, conditioning: str) -> DepthDiffusionModel:
+    """A DD whose denoiser is perturbed off its zero init, so that its conditioning reaches the output."""
+    torch.manual_seed(2)
+    dit = dd_dit_config(width=32, depth=1, num_heads=2, camera_conditioning=conditioning)
+    model = DepthDiffusionModel(DepthDiffusionConfig(dit=dit), backbone).eval()
+    gen = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        for p in model.denoiser.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=gen))
+    return model
+
+
+def _K(B: int, S: int, fx: float) -> torch.Tensor:
+    K = torch.tensor([[fx, 0.0, IMG / 2], [0.0, fx, IMG / 2], [0.0, 0.0, 1.0]])
+    return K.repeat(B, S, 1, 1)  # [B, S, 3, 3]
+
+
+@pytest.mark.parametrize("conditioning", ["pose12", "rays", "rays_prior"])
+def test_target_intrinsics_reach_dd_only_with_ray_conditionings(backbone: VGGT, conditioning: str) -> None:
+    """As Z3D's: the paper's pose12 DD ignores a target's K; the rays (and the prior) carry it."""
+    model = _ray_model(backbone, conditioning)
+    src = torch.rand(1, 2, 3, IMG, IMG, generator=torch.Generator().manual_seed(4))
+    src_poses = _poses(1, 2)
+    src_poses[:, 0] = torch.eye(4)
+    depths = []
+    for fx in (30.0, 60.0):
+        pred = model.predict(
+            src, src_poses[:, 0], _poses(1, 3), num_steps=2, generator=torch.Generator().manual_seed(0),
+            cam_from_world_src=src_poses, K_src=_K(1, 2, 40.0), K_tgt=_K(1, 3, fx),
+        )  # fmt: skip
+        assert pred.depth.shape == (1, 3, IMG, IMG) and torch.isfinite(pred.depth).all()
+        depths.append(pred.depth)
+    differs = (depths[0] - depths[1]).abs().max() > 1e-6
+    assert bool(differs) == (conditioning != "pose12")
+
+
+def test_ray_conditioned_dd_trains_and_refuses_what_it_cannot_take(backbone: VGGT) -> None:
+    model = _ray_model(backbone, "rays_prior").train()
+    src, tgt = torch.rand(2, 2, 3, IMG, IMG), torch.rand(2, 1, 3, IMG, IMG)
+    cond = model.encode_sources(src)
+    src_poses, tgt_poses = _poses(2, 2), _poses(2, 1)
+    tgt_geo, src_geo = model.camera_geometry(
+        cam_from_world_src=src_poses, K_src=_K(2, 2, 40.0), cam_from_world_tgt=tgt_poses, K_tgt=_K(2, 1, 40.0),
+        pose_scale=torch.ones(2), grid=cond.grid, source_taps=cond.taps,
+    )  # fmt: skip
+    assert src_geo.shape == (2, 2, 16, 6) and tgt_geo.shape[:3] == (2, 1, 16) and tgt_geo.shape[-1] > 6
+    # The prior's coverage of a target posed as source 0 is (nearly) complete; of a target
+    # turned away from every source, empty.
+    same_geo, _ = model.camera_geometry(
+        cam_from_world_src=src_poses, K_src=_K(2, 2, 40.0), cam_from_world_tgt=src_poses[:, :1],
+        K_tgt=_K(2, 1, 40.0), pose_scale=torch.ones(2), grid=cond.grid, source_taps=cond.taps,
+    )  # fmt: skip
+    cells = model.config.dit.prior_cells
+    assert same_geo[..., 6 + cells * cells :].mean() > 0.95
+    away = src_poses[:, :1].clone()
+    away[:, :, :3, :3] = torch.diag(torch.tensor([-1.0, 1.0, -1.0]))  # 180 degrees about y
+    away[:, :, :3, 3] = 0.0
+    away_geo, _ = model.camera_geometry(
+        cam_from_world_src=src_poses, K_src=_K(2, 2, 40.0), cam_from_world_tgt=away,
+        K_tgt=_K(2, 1, 40.0), pose_scale=torch.ones(2), grid=cond.grid, source_taps=cond.taps,
+    )  # fmt: skip
+    assert away_geo[..., 6 + cells * cells :].max() == 0
+    pose12 = relative_pose12(src_poses[:, 0], tgt_poses, torch.ones(2))
+    loss = model.flow_loss(
+        cond.taps, model.encode_targets(src, tgt), pose12, grid=cond.grid,
+        generators=[torch.Generator().manual_seed(i) for i in range(2)],
+        target_geometry=tgt_geo, source_geometry=src_geo,
+    )  # fmt: skip
+    loss.backward()
+    assert torch.isfinite(loss) and model.denoiser.x_embed.weight.grad is not None
+    with pytest.raises(ValueError, match="needs cam_from_world_src, K_src and K_tgt"):
+        model.predict(src, src_poses[:, 0], tgt_poses, num_steps=1)
+    with pytest.raises(ValueError, match="rays_warp"):
+        DepthDiffusionConfig(
+            dit=dd_dit_config(width=32, depth=1, num_heads=2, camera_conditioning="rays_warp")
+        )

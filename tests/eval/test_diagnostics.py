@@ -76,11 +76,14 @@ def test_cli_writes_and_refuses_to_overwrite(eval_world, tmp_path):
     model = pipe.save_pretrained(tmp_path / "model")
     out = tmp_path / "diag"
     args = ["analyze", "z3d", "--checkpoint", str(model), "--data", str(eval_world), "--out", str(out),
-            "--samples", "1", "--steps", "1", "--num-steps", "1", "--train-split", "test"]  # fmt: skip
+            "--samples", "1", "--steps", "1", "--num-steps", "1", "--train-split", "test",
+            "--uncertainty-samples", "3"]  # fmt: skip
     first = CliRunner().invoke(app, args)
     assert first.exit_code == 0, first.output
     report = json.loads((out / "z3d_diagnostics.json").read_text())
     assert report["config"]["checkpoint"] == str(model) and (out / "z3d_diagnostics.md").is_file()
+    assert report["config"]["uncertainty_samples"] == 3
+    assert "std of 3 samples" in (out / "z3d_diagnostics.md").read_text()
     before = (out / "z3d_diagnostics.json").read_bytes()
     again = CliRunner().invoke(app, args)
     assert again.exit_code == 2 and "--overwrite" in again.output

@@ -30,7 +30,7 @@ Log-ratios are unit-free, so the same network serves metric and relative-depth d
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, TypeVar
@@ -40,13 +40,13 @@ from einops import rearrange
 from torch import nn
 
 from z3d.backbones.base import TokenBackbone
-from z3d.diffusion.dit import DiTConfig
+from z3d.diffusion.dit import CameraConditioning, DiTConfig
 from z3d.diffusion.flow_model import FrozenEncoderFlowModel
 from z3d.diffusion.sampling import Solver
 from z3d.diffusion.schedules import (
     FlowMatchingConfig,
 )
-from z3d.model import relative_pose12, source_depth_scale
+from z3d.model import ray_conditioning, relative_pose12, source_depth_scale
 from z3d.utils.config import config_from_dict, config_to_dict
 from z3d.utils.io import CONFIG_NAME, WEIGHTS_NAME, atomic_dir, read_json_object
 from z3d.utils.shapes import check_shapes
@@ -55,6 +55,7 @@ ConfigT = TypeVar("ConfigT")
 
 __all__ = [
     "DDCondition",
+    "DD_CAMERA_CONDITIONINGS",
     "DepthCondition",
     "DepthDiffusionConfig",
     "DepthDiffusionModel",
@@ -72,6 +73,8 @@ __all__ = [
 
 DDCondition = Literal["depth", "depth_conf"]
 _NUM_TAPS: dict[str, int] = {"depth": 1, "depth_conf": 2}
+# The camera conditionings DD can take: Z3D's, less the warped 3DFM token (Z3D-specific).
+DD_CAMERA_CONDITIONINGS: tuple[str, ...] = ("pose12", "rays", "rays_prior")
 
 
 # -- patches ---------------------------------------------------------------------------------
@@ -150,9 +153,20 @@ def patches_to_depth(
 # -- the shared flow-matching objective ------------------------------------------------------
 # -- config ----------------------------------------------------------------------------------
 def dd_dit_config(
-    *, width: int, depth: int, num_heads: int, patch_size: int = 14, condition: DDCondition = "depth"
+    *,
+    width: int,
+    depth: int,
+    num_heads: int,
+    patch_size: int = 14,
+    condition: DDCondition = "depth",
+    camera_conditioning: CameraConditioning = "pose12",
 ) -> DiTConfig:
-    """The DD denoiser: Z3D's DiT with ``patch_size²``-channel signal and taps."""
+    """The DD denoiser: Z3D's DiT with ``patch_size²``-channel signal and taps.
+
+    ``camera_conditioning``: ``"pose12"`` (the paper's DD: the 12-d pose through adaLN),
+    ``"rays"`` or ``"rays_prior"`` (:data:`DD_CAMERA_CONDITIONINGS`: Z3D's per-token rays, and
+    the reprojected source depth with its coverage, which need no 3DFM token).
+    """
     if condition not in _NUM_TAPS:
         raise ValueError(f"condition: unknown {condition!r}; known {sorted(_NUM_TAPS)}")
     dim = patch_size * patch_size
@@ -163,6 +177,7 @@ def dd_dit_config(
         token_dim=dim,
         tap_dim=dim,
         num_taps=_NUM_TAPS[condition],
+        camera_conditioning=camera_conditioning,
     )
 
 
@@ -203,6 +218,11 @@ class DepthDiffusionConfig:
             )
         if not self.min_depth > 0:
             raise ValueError(f"DepthDiffusionConfig.min_depth must be > 0, got {self.min_depth}")
+        if self.dit.camera_conditioning not in DD_CAMERA_CONDITIONINGS:
+            raise ValueError(
+                f"DepthDiffusionConfig.dit.camera_conditioning: {self.dit.camera_conditioning!r} is not one "
+                f"of DD's {DD_CAMERA_CONDITIONINGS} ('rays_warp' warps 3DFM tokens, which DD never sees)"
+            )
 
 
 @dataclass(frozen=True)
@@ -311,6 +331,38 @@ class DepthDiffusionModel(FrozenEncoderFlowModel):
             depth[:, num_src:], median, self.config.patch_size, min_depth=self.config.min_depth
         )
 
+    def camera_geometry(
+        self,
+        *,
+        cam_from_world_src: torch.Tensor,
+        K_src: torch.Tensor,
+        cam_from_world_tgt: torch.Tensor,
+        K_tgt: torch.Tensor,
+        pose_scale: torch.Tensor,
+        grid: tuple[int, int],
+        source_taps: Sequence[torch.Tensor],
+    ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """Per-token camera features of the targets and sources (``(None, None)`` for ``"pose12"``).
+
+        As Z3D's (:func:`z3d.model.ray_conditioning`); the prior's source depth is read back
+        from the first tap (``exp`` of the log-ratio: the depth over source 0's median).
+
+        Shapes:
+            cam_from_world_src [B, S_src, 4, 4], K_src [B, S_src, 3, 3], cam_from_world_tgt
+            [B, S_tgt, 4, 4], K_tgt [B, S_tgt, 3, 3], pose_scale [B], source_taps L x
+            [B, S_src, P, p*p] -> [B, S_tgt, P, G_tgt], [B, S_src, P, 6].
+        """
+        dit = self.config.dit
+        if dit.camera_conditioning == "pose12":
+            return None, None
+        depth = torch.exp(unpatchify(source_taps[0].float(), grid, self.config.patch_size)[:, :, 0])
+        target, src_rays, _ = ray_conditioning(
+            dit, patch_size=self.config.patch_size, cam_from_world_src=cam_from_world_src.cpu(),
+            K_src=K_src.cpu(), cam_from_world_tgt=cam_from_world_tgt.cpu(), K_tgt=K_tgt.cpu(),
+            pose_scale=pose_scale.cpu(), grid=grid, source_depth=depth.cpu(),
+        )  # fmt: skip
+        return target, src_rays
+
     def decode(self, patches: torch.Tensor, *, grid: tuple[int, int], scale: torch.Tensor) -> torch.Tensor:
         """Depth ``[B, S_tgt, H, W]`` in the units of ``scale`` [B] (source 0's median depth)."""
         return patches_to_depth(patches, scale, grid=grid, patch_size=self.config.patch_size)
@@ -326,6 +378,9 @@ class DepthDiffusionModel(FrozenEncoderFlowModel):
         num_steps: int | None = None,
         generator: torch.Generator | None = None,
         solver: Solver = "euler",
+        cam_from_world_src: torch.Tensor | None = None,
+        K_src: torch.Tensor | None = None,
+        K_tgt: torch.Tensor | None = None,
     ) -> DepthDiffusionPrediction:
         """Target depth from source images and target poses.
 
@@ -339,26 +394,47 @@ class DepthDiffusionModel(FrozenEncoderFlowModel):
             num_steps: solver steps (default ``flow.num_inference_steps``).
             generator: RNG of the starting noise.
             solver: the ODE solver (:data:`z3d.diffusion.sampling.SOLVERS`).
+            cam_from_world_src, K_src, K_tgt: every source's pose (source 0 first, the same
+                as ``cam_from_world_src0``) and the intrinsics of sources and targets in
+                pixels of ``src_images``; needed by a ray camera conditioning only.
 
         Returns:
             Depth in the units of ``scale``.
 
         Shapes:
             src_images ``[B, S_src, 3, H, W]``, cam_from_world_src0 ``[B, 4, 4]``,
-            cam_from_world_tgt ``[B, S_tgt, 4, 4]`` -> depth ``[B, S_tgt, H, W]``.
+            cam_from_world_tgt ``[B, S_tgt, 4, 4]``, cam_from_world_src ``[B, S_src, 4, 4]``,
+            K_src ``[B, S_src, 3, 3]``, K_tgt ``[B, S_tgt, 3, 3]`` -> depth ``[B, S_tgt, H, W]``.
         """
         check_shapes(
             src_images=(src_images, "B S 3 H W"),
             cam_from_world_src0=(cam_from_world_src0, "B 4 4"),
             cam_from_world_tgt=(cam_from_world_tgt, "B S_tgt 4 4"),
             scale=(scale, "B"),
+            cam_from_world_src=(cam_from_world_src, "B S 4 4"),
+            K_src=(K_src, "B S 3 3"),
+            K_tgt=(K_tgt, "B S_tgt 3 3"),
         )
+        conditioning = self.config.dit.camera_conditioning
+        if conditioning != "pose12" and (cam_from_world_src is None or K_src is None or K_tgt is None):
+            raise ValueError(
+                f"DepthDiffusionModel.predict: camera_conditioning={conditioning!r} needs "
+                "cam_from_world_src, K_src and K_tgt"
+            )
         condition = self.encode_sources(src_images)
         scale = condition.median if scale is None else scale.float()
         pose12 = relative_pose12(cam_from_world_src0, cam_from_world_tgt, scale)
+        tgt_geo, src_geo = (None, None)
+        if conditioning != "pose12":
+            tgt_geo, src_geo = self.camera_geometry(
+                cam_from_world_src=cam_from_world_src, K_src=K_src, cam_from_world_tgt=cam_from_world_tgt,
+                K_tgt=K_tgt, pose_scale=scale, grid=condition.grid, source_taps=condition.taps,
+            )  # fmt: skip
+            device = src_images.device
+            tgt_geo, src_geo = tgt_geo.to(device), src_geo.to(device)
         patches = self.sample(
             condition.taps, pose12, grid=condition.grid, num_steps=num_steps, generator=generator,
-            solver=solver,
+            solver=solver, target_geometry=tgt_geo, source_geometry=src_geo,
         )  # fmt: skip
         depth = self.decode(patches, grid=condition.grid, scale=scale)
         return DepthDiffusionPrediction(depth=depth, log_ratio=patches, scale=scale)

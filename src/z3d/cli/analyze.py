@@ -118,6 +118,9 @@ def z3d_diagnostics(
     num_steps: int = typer.Option(50, "--num-steps", min=1, help="Euler steps (all but the steps sweep)"),
     steps: str = typer.Option("1,2,4,10,50", "--steps", help="comma-separated step counts of the sweep"),
     seed: int = typer.Option(0, "--seed", help="noise seed"),
+    uncertainty_samples: int = typer.Option(
+        4, "--uncertainty-samples", min=2, help="samples per target whose std is the uncertainty"
+    ),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing report in --out"),
 ) -> None:
     """Diagnose a Z3D model: identity probe, train vs held-out, σ bands, steps, std vs error."""
@@ -137,7 +140,7 @@ def z3d_diagnostics(
         step_counts = tuple(int(s) for s in steps.split(",") if s.strip())
         config = DiagnosticsConfig(
             protocol=protocol, split=split, train_split=train_split, samples=samples,
-            steps=step_counts, num_steps=num_steps, seed=seed,
+            steps=step_counts, num_steps=num_steps, seed=seed, uncertainty_samples=uncertainty_samples,
         )  # fmt: skip
         pipeline = Z3DPipeline.from_pretrained(checkpoint, mixed_precision="auto")
         with torch.no_grad():

@@ -280,6 +280,7 @@ def run_diagnostics(pipeline: Z3DPipeline, root, config: DiagnosticsConfig) -> d
             "samples": config.samples,
             "num_steps": config.num_steps,
             "seed": config.seed,
+            "uncertainty_samples": config.uncertainty_samples,
             "conditioning": getattr(pipeline.model.config.dit, "camera_conditioning", "pose12"),
         },  # fmt: skip
         "sample_ids": [sid for sid, _ in test],
@@ -307,7 +308,8 @@ def diagnostics_markdown(report: dict[str, Any]) -> str:
         f"| identity probe: Z3D AbsRel / 3DFM oracle AbsRel | {f(idn['z3d_abs_rel'])} / {f(idn['oracle_abs_rel'])} "
         f"(ratio {f(idn['ratio'])}) |",
         f"| AbsRel on train rooms / held-out rooms | {f(fit_['train_abs_rel'])} / {f(fit_['held_out_abs_rel'])} |",
-        f"| Spearman(per-pixel std, abs error) | {f(unc['spearman_std_error'])} |",
+        f"| Spearman(per-pixel std of {report['config'].get('uncertainty_samples', 4)} samples, abs error) "
+        f"| {f(unc['spearman_std_error'])} |",
         "",
         "| Euler steps | AbsRel | gradient W1 |",
         "|---|---|---|",

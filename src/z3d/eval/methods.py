@@ -185,6 +185,9 @@ class DepthDiffusionMethod:
                     num_steps=self.num_steps,
                     generator=gen,
                     solver=self.solver,
+                    cam_from_world_src=src.cam_from_world[None].to(device),
+                    K_src=src.K[None].to(device),
+                    K_tgt=tgt.K[None].to(device),
                 )
             draws.append(out.depth.float().cpu()[0])  # [S_tgt, H, W]
         samples = torch.stack(draws)  # [N, S_tgt, H, W]

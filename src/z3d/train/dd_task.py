@@ -151,9 +151,14 @@ class DDTrainModule(nn.Module):
         *,
         grid: tuple[int, int],
         generators: list[torch.Generator],
+        target_geometry: torch.Tensor | None = None,
+        source_geometry: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Velocity MSE of one batch (see :meth:`DepthDiffusionModel.flow_loss`)."""
-        return self.dd.flow_loss(taps, x0_patches, pose12, grid=grid, generators=generators)
+        return self.dd.flow_loss(
+            taps, x0_patches, pose12, grid=grid, generators=generators,
+            target_geometry=target_geometry, source_geometry=source_geometry,
+        )  # fmt: skip
 
 
 def _sample_key(meta: dict[str, Any]) -> tuple:
@@ -216,7 +221,15 @@ class DDTask(FrozenBackboneTask):
         generators = [sample_generator(seed, p) for p in batch["positions"]]
         p = dd.config.patch_size
         grid = (src.images.shape[-2] // p, src.images.shape[-1] // p)
-        loss = model(taps, x0, pose12, grid=grid, generators=generators)
+        tgt_geo, src_geo = dd.camera_geometry(
+            cam_from_world_src=src.cam_from_world, K_src=src.K, cam_from_world_tgt=tgt.cam_from_world,
+            K_tgt=tgt.K, pose_scale=scale, grid=grid, source_taps=taps,
+        )  # fmt: skip  # (None, None) for pose12
+        loss = model(
+            taps, x0, pose12, grid=grid, generators=generators,
+            target_geometry=None if tgt_geo is None else tgt_geo.to(device),
+            source_geometry=None if src_geo is None else src_geo.to(device),
+        )  # fmt: skip
         return loss, {"flow_mse": loss.detach()}
 
     def export(self, model: nn.Module, directory: Path) -> None:
