@@ -232,13 +232,12 @@ class Z3DModel(FrozenEncoderFlowModel):
             cam_from_world_tgt=cam_from_world_tgt, K_tgt=K_tgt, pose_scale=pose_scale, grid=grid,
             source_depth=source_depth,
         )  # fmt: skip
-        inv_scale = 1.0 / pose_scale.double()
         if dit.camera_conditioning == "rays_warp":
             if source_taps is None:
                 raise ValueError("source_taps: camera_conditioning='rays_warp' needs the source tokens")
             index, valid = warp_source_indices(
                 depth_tgt, K_tgt, cam_from_world_tgt, K_src, cam_from_world_src,
-                grid=grid, patch_size=patch, translation_scale=inv_scale,
+                grid=grid, patch_size=patch, translation_scale=1.0 / pose_scale.double(),
             )  # fmt: skip  # [B, S_tgt, P]
             tokens = source_taps[self.backbone.target_tap]  # [B, S_src, P, C]
             flat = self.standardizer.normalize(tokens.float()).flatten(1, 2).cpu()  # [B, S_src*P, C]

@@ -344,8 +344,9 @@ class DepthDiffusionModel(FrozenEncoderFlowModel):
     ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """Per-token camera features of the targets and sources (``(None, None)`` for ``"pose12"``).
 
-        As Z3D's (:func:`z3d.model.ray_conditioning`); the prior's source depth is read back
-        from the first tap (``exp`` of the log-ratio: the depth over source 0's median).
+        As Z3D's (:func:`z3d.model.ray_conditioning`, computed on the CPU); the prior's source
+        depth is read back from the first tap (``exp`` of the log-ratio: the depth over source
+        0's median). The features are returned on the taps' device.
 
         Shapes:
             cam_from_world_src [B, S_src, 4, 4], K_src [B, S_src, 3, 3], cam_from_world_tgt
@@ -361,7 +362,8 @@ class DepthDiffusionModel(FrozenEncoderFlowModel):
             K_src=K_src.cpu(), cam_from_world_tgt=cam_from_world_tgt.cpu(), K_tgt=K_tgt.cpu(),
             pose_scale=pose_scale.cpu(), grid=grid, source_depth=depth.cpu(),
         )  # fmt: skip
-        return target, src_rays
+        device = source_taps[0].device
+        return target.to(device), src_rays.to(device)
 
     def decode(self, patches: torch.Tensor, *, grid: tuple[int, int], scale: torch.Tensor) -> torch.Tensor:
         """Depth ``[B, S_tgt, H, W]`` in the units of ``scale`` [B] (source 0's median depth)."""
@@ -424,14 +426,10 @@ class DepthDiffusionModel(FrozenEncoderFlowModel):
         condition = self.encode_sources(src_images)
         scale = condition.median if scale is None else scale.float()
         pose12 = relative_pose12(cam_from_world_src0, cam_from_world_tgt, scale)
-        tgt_geo, src_geo = (None, None)
-        if conditioning != "pose12":
-            tgt_geo, src_geo = self.camera_geometry(
-                cam_from_world_src=cam_from_world_src, K_src=K_src, cam_from_world_tgt=cam_from_world_tgt,
-                K_tgt=K_tgt, pose_scale=scale, grid=condition.grid, source_taps=condition.taps,
-            )  # fmt: skip
-            device = src_images.device
-            tgt_geo, src_geo = tgt_geo.to(device), src_geo.to(device)
+        tgt_geo, src_geo = self.camera_geometry(
+            cam_from_world_src=cam_from_world_src, K_src=K_src, cam_from_world_tgt=cam_from_world_tgt,
+            K_tgt=K_tgt, pose_scale=scale, grid=condition.grid, source_taps=condition.taps,
+        )  # fmt: skip  # (None, None) for pose12
         patches = self.sample(
             condition.taps, pose12, grid=condition.grid, num_steps=num_steps, generator=generator,
             solver=solver, target_geometry=tgt_geo, source_geometry=src_geo,

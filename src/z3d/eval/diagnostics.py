@@ -308,7 +308,7 @@ def diagnostics_markdown(report: dict[str, Any]) -> str:
         f"| identity probe: Z3D AbsRel / 3DFM oracle AbsRel | {f(idn['z3d_abs_rel'])} / {f(idn['oracle_abs_rel'])} "
         f"(ratio {f(idn['ratio'])}) |",
         f"| AbsRel on train rooms / held-out rooms | {f(fit_['train_abs_rel'])} / {f(fit_['held_out_abs_rel'])} |",
-        f"| Spearman(per-pixel std of {report['config'].get('uncertainty_samples', 4)} samples, abs error) "
+        f"| Spearman(per-pixel std of {report['config']['uncertainty_samples']} samples, abs error) "
         f"| {f(unc['spearman_std_error'])} |",
         "",
         "| Euler steps | AbsRel | gradient W1 |",

@@ -226,9 +226,7 @@ class DDTask(FrozenBackboneTask):
             K_tgt=tgt.K, pose_scale=scale, grid=grid, source_taps=taps,
         )  # fmt: skip  # (None, None) for pose12
         loss = model(
-            taps, x0, pose12, grid=grid, generators=generators,
-            target_geometry=None if tgt_geo is None else tgt_geo.to(device),
-            source_geometry=None if src_geo is None else src_geo.to(device),
+            taps, x0, pose12, grid=grid, generators=generators, target_geometry=tgt_geo, source_geometry=src_geo
         )  # fmt: skip
         return loss, {"flow_mse": loss.detach()}
 
