@@ -19,7 +19,9 @@
 # the shipped Z3D: features_1to1, z3d_prediction_ablation, features_2to4_1600, z3d_residual_abl_s2;
 # the one shipped before it: features_1to1, features_2to4_1600, z3d_warp_s1, z3d_warp_s2; follow-ups: dd_s1_long,
 # dd_s2_long, z3d_warp_dl10_s1, z3d_warp_dl10_s2; chosen on validation rooms: world_val, world_600,
-# features_1to1_600_6400, z3d_regularisation; DD with the rays: dd_rays_s1, dd_rays_s2.
+# features_1to1_600_6400, z3d_regularisation; DD with the rays: dd_rays_s1, dd_rays_s2; the rendered
+# view (the shipped Z3D): features_1to1_render, z3d_render_s1, features_2to4_1600_render, z3d_render_s2;
+# its untrained start: z3d_render_init.
 # BF16=1 encodes the caches under bf16 autocast (only where the CPU has AMX; fp32 elsewhere).
 # Re-runnable: a finished run (OUT/model/config.json) is skipped, a begun one (a non-empty OUT)
 # resumes from its last checkpoint (from step 0 when it has none: `z3d train` refuses a non-empty
@@ -285,6 +287,40 @@ step_dd_rays_s1() {
 step_dd_rays_s2() {
   train "$R/dd_rays_s2" z3d train dd --preset dd_toy_2to4 --data "$D" --backbone "$BB" --init "$R/dd_rays_s1/model" \
     --out "$R/dd_rays_s2" --threads 1 --steps 600 --set model.dit.camera_conditioning=rays_prior --set train.ckpt_every=100
+}
+
+# The rendered view (rays_render, docs/models.md): the target views rendered from the sources by
+# their 3DFM depth, encoded by the 3DFM, hand the denoiser a token of the target's own view; the
+# caches also hold those tokens (--render-tokens), the rest as the plain caches. The shipped
+# residual recipe otherwise (400 + 600 steps, lambda = 10, clean tokens as a correction).
+step_features_1to1_render() {
+  [[ -f $C/toy_1to1_train_render/index.json ]] && { echo "skip cache 1to1 render (finished)"; return; }
+  timed features_1to1_render z3d features --backbone "$BB" --data "$D" --split train --setting 1to1 \
+    --out "$C/toy_1to1_train_render" --render-tokens ${BF16:+--bf16} --batch-size 16
+}
+step_features_2to4_1600_render() {
+  [[ -f $C/toy_2to4_train_1600_render/index.json ]] && { echo "skip cache 2to4 1600 render (finished)"; return; }
+  timed features_2to4_1600_render z3d features --backbone "$BB" --data "$D" --split train --setting 2to4 \
+    --length 1600 --out "$C/toy_2to4_train_1600_render" --render-tokens ${BF16:+--bf16} --batch-size 8
+}
+RENDER=(--set model.dit.camera_conditioning=rays_render --set depth_loss_weight=10.0 "${RESIDUAL[@]}")
+step_z3d_render_s1() {
+  train "$R/render_s1" z3d train z3d --config toy --stage 1 --backbone "$BB" --data "$D" \
+    --features "$C/toy_1to1_train_render" --out "$R/render_s1" --threads 1 \
+    --set train.seed=0 --set train.steps=400 --set train.val_every=0 --set train.ckpt_every=100 \
+    --set train.ema_decay=0.99 "${RENDER[@]}"
+}
+# The same model before any training (one step at lr 0: the zero-initialised correction, so it
+# returns the rendered view's token), the reference its training is measured against.
+step_z3d_render_init() {
+  train "$R/render_init" z3d train z3d --config toy --stage 1 --backbone "$BB" --data "$D" \
+    --features "$C/toy_1to1_train_render" --out "$R/render_init" --threads 1 \
+    --set train.seed=0 --set train.steps=1 --set train.val_every=0 --set train.optim.lr=0.0 "${RENDER[@]}"
+}
+step_z3d_render_s2() {
+  train "$R/render_s2" z3d train z3d --config toy --stage 2 --backbone "$BB" --data "$D" \
+    --features "$C/toy_2to4_train_1600_render" --init "$R/render_s1/model" --out "$R/render_s2" --threads 1 \
+    --set train.seed=0 --set train.steps=600 --set train.ckpt_every=100 "${RENDER[@]}"
 }
 
 # LVSM does not use the 3DFM (it renders RGB; the 3DFM reads its output at evaluation).

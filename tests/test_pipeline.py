@@ -236,7 +236,7 @@ def test_raises(pipe, image_paths, tmp_path):
         pipe(image_paths, **good, targets_image_size=(56, 56))
 
 
-@pytest.mark.parametrize("conditioning", ["pose12", "rays", "rays_prior", "rays_warp"])
+@pytest.mark.parametrize("conditioning", ["pose12", "rays", "rays_prior", "rays_warp", "rays_render"])
 def test_target_intrinsics_reach_the_depth_only_with_ray_conditionings(conditioning: str) -> None:
     """The paper's pose12 ignores a target's K; rays (and the prior, the warped tokens) carry it."""
     pipe = tiny_pipeline(camera_conditioning=conditioning)

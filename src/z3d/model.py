@@ -33,7 +33,13 @@ from z3d.diffusion.schedules import (
     FlowMatchingConfig,
 )
 from z3d.geometry.cameras import pose_vector_12d
-from z3d.geometry.rays import patch_plucker_rays, reprojected_depth, reprojection_prior, warp_source_indices
+from z3d.geometry.rays import (
+    patch_plucker_rays,
+    render_source_views,
+    reprojected_depth,
+    reprojection_prior,
+    warp_source_indices,
+)
 from z3d.utils.shapes import check_shapes
 
 
@@ -99,7 +105,7 @@ def ray_conditioning(
     What every denoiser over a patch grid can be given, whatever its tokens are (Z3D's 3DFM
     tokens, DD's depth patches): each target token's and source token's patch-centre Plücker
     ray in source 0's frame with translations divided by ``pose_scale`` (as the 12-d pose),
-    and for ``"rays_prior"`` / ``"rays_warp"`` the sources' depth reprojected into every
+    and for ``"rays_prior"`` and after it the sources' depth reprojected into every
     target patch, rescaled so that source 0's median is 1 (the reprojection baseline's
     scaling, DECISIONS §5), with its coverage.
 
@@ -163,6 +169,41 @@ def encode_target_tokens(
     return tokens.patch_taps()[backbone.target_tap][:, num_src:].float()
 
 
+@torch.no_grad()
+def render_target_tokens(
+    backbone: TokenBackbone,
+    source_images: torch.Tensor,
+    source_depth: torch.Tensor,
+    *,
+    K_src: torch.Tensor,
+    cam_from_world_src: torch.Tensor,
+    K_tgt: torch.Tensor,
+    cam_from_world_tgt: torch.Tensor,
+    pose_scale: torch.Tensor,
+) -> torch.Tensor:
+    """``"rays_render"``'s tokens: each target view rendered from the sources, encoded after them.
+
+    The sources' pixels are forward-warped into every target camera by the 3DFM's source
+    depth (:func:`z3d.geometry.rays.render_source_views`: z-buffered, holes filled by the
+    nearest pixel; the depth rescaled so that source 0's median is 1, translations divided by
+    ``pose_scale``, as the prior), and the renderings are encoded as targets are
+    (:func:`encode_target_tokens`: jointly after the sources).
+
+    Shapes:
+        source_images [B, S_src, 3, H, W], source_depth [B, S_src, H, W] (any units), K_src
+        [B, S_src, 3, 3], cam_from_world_src [B, S_src, 4, 4], K_tgt [B, S_tgt, 3, 3],
+        cam_from_world_tgt [B, S_tgt, 4, 4], pose_scale [B] -> [B, S_tgt, P, C] (float32).
+    """
+    device = source_images.device
+    depth = source_depth.float().cpu()
+    median0 = source_depth_scale(depth, depth > 0)  # [B]
+    rendered, _ = render_source_views(
+        source_images.float().cpu(), depth / median0[:, None, None, None], K_src.cpu(), cam_from_world_src.cpu(),
+        K_tgt.cpu(), cam_from_world_tgt.cpu(), translation_scale=1.0 / pose_scale.double().cpu(),
+    )  # fmt: skip  # [B, S_tgt, 3, H, W]
+    return encode_target_tokens(backbone, source_images, rendered.to(device))
+
+
 class Z3DModel(FrozenEncoderFlowModel):
     """Frozen backbone + trainable denoiser + token statistics.
 
@@ -199,6 +240,8 @@ class Z3DModel(FrozenEncoderFlowModel):
         grid: tuple[int, int],
         source_depth: torch.Tensor | None = None,
         source_taps: Sequence[torch.Tensor] | None = None,
+        source_images: torch.Tensor | None = None,
+        render_tokens: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """Per-token camera features of the targets and the sources for the DiT's conditioning.
 
@@ -211,9 +254,13 @@ class Z3DModel(FrozenEncoderFlowModel):
             K_src, K_tgt: their intrinsics in pixels of the backbone's input images.
             pose_scale: source 0's median depth in the poses' units, per sample.
             grid: the patch grid.
-            source_depth: the 3DFM's depth of the sources (any units; ``"rays_prior"``, ``"rays_warp"``).
+            source_depth: the 3DFM's depth of the sources (any units; ``"rays_prior"`` and after).
             source_taps: the sources' patch tokens of every tap (``"rays_warp"``: its warped
                 tokens are the ``target_tap`` ones, standardised as the target tokens are).
+            source_images: the sources' RGB in [0, 1] (``"rays_render"`` without ``render_tokens``:
+                the target views are rendered from them and encoded, :func:`render_target_tokens`).
+            render_tokens: the rendered target views' raw ``target_tap`` tokens, when already
+                computed (a feature cache).
 
         Returns:
             ``(target_geometry, source_geometry)``; ``(None, None)`` for ``"pose12"``.
@@ -245,6 +292,22 @@ class Z3DModel(FrozenEncoderFlowModel):
             warped = torch.gather(flat, 1, index.reshape(B, S_tgt * P, 1).expand(-1, -1, flat.shape[-1]))
             warped = warped.reshape(B, S_tgt, P, -1) * valid[..., None]  # [B, S_tgt, P, C]
             target = torch.cat([target, warped.to(target.dtype), valid[..., None].to(target.dtype)], dim=-1)
+        elif dit.camera_conditioning == "rays_render":
+            if render_tokens is None:
+                if source_images is None:
+                    raise ValueError(
+                        "source_images: camera_conditioning='rays_render' needs the source images"
+                    )
+                render_tokens = render_target_tokens(
+                    self.backbone, source_images, source_depth, K_src=K_src, cam_from_world_src=cam_from_world_src,
+                    K_tgt=K_tgt, cam_from_world_tgt=cam_from_world_tgt, pose_scale=pose_scale,
+                )  # fmt: skip  # [B, S_tgt, P, C]
+            rendered = self.standardizer.normalize(render_tokens.float()).cpu()  # [B, S_tgt, P, C]
+            B, S_tgt, H, W = depth_tgt.shape
+            h, w = grid
+            coverage = (depth_tgt > 0).float().reshape(B, S_tgt, h, patch, w, patch).mean(dim=(3, 5))
+            coverage = coverage.reshape(B, S_tgt, h * w, 1)  # [B, S_tgt, P, 1]
+            target = torch.cat([target, rendered.to(target.dtype), coverage.to(target.dtype)], dim=-1)
         return target, src_rays
 
     @torch.no_grad()

@@ -617,7 +617,7 @@ class Z3DPipeline:
             cam_from_world_src=(src_pose if src_pose is not None else src_cams.double())[None],
             K_src=src_K[None], cam_from_world_tgt=tgt_pose[None], K_tgt=K_out[None].float(),
             pose_scale=pose_scale, grid=grid, source_depth=src_pred.depth.float().cpu(),
-            source_taps=[t.cpu() for t in taps],
+            source_taps=[t.cpu() for t in taps], source_images=src_images[None].to(device),
         )  # fmt: skip  # [1, S_tgt, P, G_tgt], [1, S_src, P, G_src] (None for pose12)
         src_geo = None if src_geo is None else src_geo.to(device).expand(num_samples, *src_geo.shape[1:])
         group, depth_chunks, conf_chunks = self.target_group_size, [], []

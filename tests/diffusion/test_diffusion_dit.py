@@ -217,7 +217,7 @@ def test_config_roundtrip_and_presets() -> None:
 
 
 # -- camera conditioning ---------------------------------------------------------------------
-@pytest.mark.parametrize("conditioning", ["rays", "rays_prior", "rays_warp"])
+@pytest.mark.parametrize("conditioning", ["rays", "rays_prior", "rays_warp", "rays_render"])
 def test_ray_conditionings_read_per_token_geometry(conditioning: str) -> None:
     cfg = _config(camera_conditioning=conditioning, prior_cells=2)
     model = _randomize(DiT(cfg)).eval()
@@ -252,6 +252,11 @@ def test_camera_conditioning_dims_and_paper_default() -> None:
     assert not hasattr(DiT(_config()), "target_geometry_embed")  # the paper's model is unchanged
     assert _config(camera_conditioning="rays").target_geometry_dim == 6
     assert _config(camera_conditioning="rays_prior", prior_cells=7).target_geometry_dim == 6 + 2 * 49
+    warp, render = (_config(camera_conditioning=c, prior_cells=2) for c in ("rays_warp", "rays_render"))
+    assert warp.target_geometry_dim == render.target_geometry_dim == 6 + 8 + warp.in_dim + 1
+    assert warp.warped_token_slice == render.warped_token_slice  # the same layout, another token
+    with pytest.raises(ValueError, match="no warped token"):
+        _ = _config(camera_conditioning="rays_prior").warped_token_slice
     with pytest.raises(ValueError, match="camera_conditioning"):
         _config(camera_conditioning="plucker")
 
@@ -305,6 +310,8 @@ def test_prediction_config() -> None:
         _config(camera_conditioning="rays", prediction="sample", warp_residual=True)
     cfg = _config(camera_conditioning="rays_warp", prediction="sample", warp_residual=True)
     assert config_from_dict(DiTConfig, config_to_dict(cfg)) == cfg
+    render = _config(camera_conditioning="rays_render", prediction="sample", warp_residual=True)
+    assert config_from_dict(DiTConfig, config_to_dict(render)) == render
     old = config_to_dict(_config(camera_conditioning="rays_warp"))  # a config written before these fields
     for key in ("prediction", "sample_sigma_min", "warp_residual"):
         old.pop(key)

@@ -179,3 +179,28 @@ def test_missing_buckets_are_skipped_and_no_sequences_is_an_error(eval_world, me
         evaluate(
             methods[:1], eval_world, tmp_path / "x", config=_config(buckets=("nowhere",)), backbone=backbone
         )
+
+
+def test_render_method_is_optional_and_is_the_oracle_at_a_source_camera(eval_world, eval_bundle, tmp_path):
+    """Render+3DFM runs only when named; at source 0's own camera its rendering is the real image."""
+    from dataclasses import replace
+
+    from z3d.eval.methods import OPTIONAL_METHOD_NAMES, RENDER, OracleMethod
+    from z3d.eval.runner import iter_samples
+
+    assert RENDER in OPTIONAL_METHOD_NAMES and RENDER not in METHOD_NAMES
+    sources = method_sources(eval_bundle, protocol="1to1")
+    (render,), backbone = build_methods(sources, names=(RENDER,))
+    _, sample = next(iter(iter_samples(eval_world, _config())))
+    out = render.predict(sample, scale=1.0, seed=0)
+    assert out.depth.shape == sample.targets.depth.shape and out.rgb.shape == sample.targets.images.shape
+    assert 0.0 < float(out.observed.float().mean()) < 1.0  # some target pixels saw no source
+    at_source = replace(sample, targets=sample.sources)
+    torch.testing.assert_close(
+        render.predict(at_source, scale=1.0, seed=0).depth,
+        OracleMethod(backbone).predict(at_source, scale=1.0, seed=0).depth, rtol=1e-4, atol=1e-5,
+    )  # fmt: skip
+    rows = evaluate([render], eval_world, tmp_path, config=_config(max_per_bucket=1))
+    assert {r["method"] for r in rows} == {RENDER} and all(HOLE_FRACTION in r for r in rows)
+    with pytest.raises(ValueError, match="unknown"):
+        build_methods(sources, names=("Render",))

@@ -8,12 +8,15 @@ import pytest
 import torch
 
 from z3d.geometry.rays import (
+    fill_nearest_values,
     patch_centers,
     patch_plucker_rays,
     prior_dim,
+    render_source_views,
     reprojected_depth,
     reprojection_prior,
     zbuffer_splat,
+    zbuffer_splat_values,
 )
 
 
@@ -75,6 +78,57 @@ def test_zbuffer_keeps_the_nearest_point():
     out = zbuffer_splat(uv, z, 3, 3)
     assert out[1, 1] == 2.0  # two points land on (1, 1): the nearer wins
     assert int((out > 0).sum()) == 1  # the others fall outside the image
+
+
+def test_zbuffer_carries_the_values_of_the_nearest_point():
+    uv = torch.tensor([[1.2, 0.9], [0.8, 1.1], [0.0, 2.0]], dtype=torch.float64)
+    z = torch.tensor([3.0, 2.0, 4.0], dtype=torch.float64)
+    values = torch.tensor([[10.0, 20.0, 30.0], [-1.0, -2.0, -3.0]], dtype=torch.float64)  # [K=2, N=3]
+    depth, out = zbuffer_splat_values(uv, z, values, 3, 3)
+    assert torch.equal(depth, zbuffer_splat(uv, z, 3, 3))
+    assert out[:, 1, 1].tolist() == [20.0, -2.0]  # the nearer of the two points on (1, 1)
+    assert out[:, 2, 0].tolist() == [30.0, -3.0]
+    assert int((out[0] != 0).sum()) == 2  # nothing elsewhere
+
+
+def test_nearest_fill_takes_the_nearest_observed_pixel():
+    values = torch.arange(2 * 3 * 4, dtype=torch.float64).reshape(2, 3, 4)
+    observed = torch.zeros(3, 4, dtype=torch.bool)
+    observed[0, 0] = observed[2, 3] = True
+    out = fill_nearest_values(values, observed)
+    assert torch.equal(out[:, 0, 1], values[:, 0, 0]) and torch.equal(out[:, 2, 2], values[:, 2, 3])
+    assert torch.equal(out[:, observed], values[:, observed])  # observed pixels are kept
+    assert torch.equal(
+        fill_nearest_values(values, torch.zeros(3, 4, dtype=torch.bool)), torch.zeros_like(values)
+    )
+
+
+def test_rendering_a_view_into_itself_returns_its_image():
+    H = W = 14
+    gen = torch.Generator().manual_seed(0)
+    depth = 1.0 + torch.rand(1, 1, H, W, dtype=torch.float64, generator=gen)
+    image = torch.rand(1, 1, 3, H, W, generator=gen)
+    K, T = _K(12.0, H, W)[None, None], _pose(0.2, (0.3, 0.0, -1.0))[None, None]
+    rendered, out = render_source_views(image, depth, K, T, K, T, translation_scale=torch.ones(1))
+    assert rendered.shape == (1, 1, 3, H, W) and rendered.dtype == image.dtype
+    torch.testing.assert_close(rendered, image)
+    assert torch.allclose(out.double(), depth, atol=1e-5)
+
+
+def test_rendering_moves_pixels_with_their_depth_and_fills_every_hole():
+    """A plane at z = 2 seen by a source; a target slid sideways sees the source's columns shifted."""
+    H = W = 28
+    f = 28.0
+    K = _K(f, H, W)[None, None]
+    depth = torch.full((1, 1, H, W), 2.0, dtype=torch.float64)
+    image = torch.linspace(0, 1, W).expand(1, 1, 3, H, W).clone()  # colour = column
+    src = torch.eye(4, dtype=torch.float64)[None, None]
+    tgt = _pose(0.0, (-4.0 / f * 2.0, 0.0, 0.0))[None, None]  # camera 4 px of disparity to the right
+    rendered, out = render_source_views(image, depth, K, src, K, tgt, translation_scale=torch.ones(1))
+    # Target column j shows source column j + 4; the last 4 columns saw nothing and are filled.
+    torch.testing.assert_close(rendered[0, 0, :, :, : W - 4], image[0, 0, :, :, 4:])
+    assert bool((out[0, 0, :, W - 4 :] == 0).all()) and bool((out[0, 0, :, : W - 4] > 0).all())
+    torch.testing.assert_close(rendered[0, 0, :, :, W - 4 :], image[0, 0, :, :, W - 1 :].expand(3, H, 4))
 
 
 def test_reprojecting_a_view_into_itself_returns_its_depth():

@@ -443,3 +443,75 @@ def test_extra_feature_caches_are_appended_in_order(toy, tmp_path):
     alone = replace(config, data=replace(config.data, features=None))
     with pytest.raises(ValueError, match="extra_features"):
         Z3DTask(alone, device="cpu").train_dataset()
+
+
+# -- rays_render: the tokens of the rendered target views ------------------------------------------
+@pytest.fixture(scope="module")
+def render_cache(toy) -> Path:
+    from z3d.cli.train_z3d import features_command
+
+    out = toy["root"] / "cache_render"
+    app = _cli(("features", features_command), ("noop", lambda: None))
+    args = ["features", "--backbone", str(toy["backbone"]), "--data", str(toy["data"]), "--out", str(out)]
+    result = CliRunner().invoke(app, [*args, "--shard-size", "16", "--device", "cpu", "--render-tokens"])
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def _render_config(toy, cache: Path | None, **train) -> Z3DTrainConfig:
+    config = _config(toy, features=cache is not None, **train)
+    dit = replace(
+        config.model.dit, camera_conditioning="rays_render", prediction="sample", warp_residual=True
+    )
+    data = replace(config.data, features=None if cache is None else str(cache))
+    return replace(config, model=replace(config.model, dit=dit), data=data)
+
+
+def test_render_token_cache_holds_the_rendered_views_tokens(toy, render_cache):
+    from z3d.model import render_target_tokens
+
+    cache, plain = FeatureCache(render_cache), FeatureCache(toy["cache"])
+    assert cache.index["render_tokens"] is True and "render_tokens" not in plain.index
+    assert plain[0].render_tokens is None
+    dataset = SceneDataset(toy["data"], "train", num_sources=1, num_targets=1, load_ldi=False)
+    backbone = Z3DTask(_config(toy), device="cpu").load_backbone()
+    sample, item = dataset[5], cache[5]
+    torch.testing.assert_close(item.target_tokens, plain[5].target_tokens)  # the rest is the plain cache's
+    src, tgt = sample.sources, sample.targets
+    depth = backbone.decode_depth([t[None] for t in item.source_taps], grid=item.grid).depth  # as cached
+    expected = render_target_tokens(
+        backbone, src.images[None], depth, K_src=src.K[None],
+        cam_from_world_src=src.cam_from_world[None], K_tgt=tgt.K[None],
+        cam_from_world_tgt=tgt.cam_from_world[None], pose_scale=item.depth_scale[None],
+    )  # fmt: skip
+    torch.testing.assert_close(item.render_tokens, expected[0], rtol=1e-4, atol=1e-4)
+    assert (item.render_tokens - item.target_tokens).abs().mean() > 1e-3  # a rendering, not the target
+    from z3d.train.features import FeatureCaches
+
+    with pytest.raises(ValueError, match="render_tokens"):
+        FeatureCaches([cache, plain])
+
+
+def test_rays_render_trains_from_the_cache_as_on_the_fly(toy, render_cache, tmp_path):
+    cached = run_z3d_training(
+        _render_config(toy, render_cache, steps=2), out_dir=tmp_path / "cached", cpu=True
+    )
+    live = run_z3d_training(_render_config(toy, None, steps=2), out_dir=tmp_path / "live", cpu=True)
+    torch.testing.assert_close(_losses(live.history), _losses(cached.history), rtol=1e-3, atol=1e-4)
+    with pytest.raises(ValueError, match="--render-tokens"):
+        run_z3d_training(_render_config(toy, toy["cache"], steps=1), out_dir=tmp_path / "plain", cpu=True)
+
+
+def test_a_rendered_view_of_source_0_is_source_0(toy):
+    """At source 0's camera the rendering is source 0's image, so its token is source 0's, encoded after it."""
+    from z3d.model import encode_target_tokens, render_target_tokens
+
+    backbone = Z3DTask(_config(toy), device="cpu").load_backbone()
+    sample = SceneDataset(toy["data"], "train", num_sources=1, num_targets=1, load_ldi=False)[0]
+    src = sample.sources
+    depth = backbone.decode_depth(backbone.encode(src.images[None]).patch_taps(), grid=(4, 4)).depth
+    tokens = render_target_tokens(
+        backbone, src.images[None], depth, K_src=src.K[None], cam_from_world_src=src.cam_from_world[None],
+        K_tgt=src.K[None], cam_from_world_tgt=src.cam_from_world[None], pose_scale=torch.ones(1),
+    )  # fmt: skip
+    torch.testing.assert_close(tokens, encode_target_tokens(backbone, src.images[None], src.images[None]))

@@ -221,7 +221,7 @@ class DepthDiffusionConfig:
         if self.dit.camera_conditioning not in DD_CAMERA_CONDITIONINGS:
             raise ValueError(
                 f"DepthDiffusionConfig.dit.camera_conditioning: {self.dit.camera_conditioning!r} is not one "
-                f"of DD's {DD_CAMERA_CONDITIONINGS} ('rays_warp' warps 3DFM tokens, which DD never sees)"
+                f"of DD's {DD_CAMERA_CONDITIONINGS} ('rays_warp' and 'rays_render' hand over 3DFM tokens, which DD never sees)"
             )
 
 

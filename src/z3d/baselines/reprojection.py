@@ -23,11 +23,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal, get_args
 
-import numpy as np
 import torch
-from scipy.ndimage import distance_transform_edt
 
 from z3d.geometry import reproject_depth, validate_cam_from_world, validate_intrinsics
+from z3d.geometry.rays import fill_nearest_values
 from z3d.utils.shapes import check_shapes
 
 __all__ = ["FillMode", "ReprojectionConfig", "ReprojectionOutput", "fill_nearest", "reproject_to_targets"]
@@ -73,13 +72,7 @@ def fill_nearest(depth: torch.Tensor, is_observed: torch.Tensor) -> torch.Tensor
     Shapes:
         depth, is_observed: [H, W] -> [H, W].
     """
-    if not bool(is_observed.any()):
-        return torch.zeros_like(depth)
-    holes = (~is_observed).cpu().numpy()
-    _, (rows, cols) = distance_transform_edt(holes, return_indices=True)  # [H, W] each
-    rows_t = torch.from_numpy(rows.astype(np.int64)).to(depth.device)
-    cols_t = torch.from_numpy(cols.astype(np.int64)).to(depth.device)
-    return depth[rows_t, cols_t]
+    return fill_nearest_values(depth[None], is_observed)[0]
 
 
 def _splat_one(

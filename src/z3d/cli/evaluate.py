@@ -56,7 +56,8 @@ def run(
     methods: str | None = typer.Option(
         None,
         "--methods",
-        help="comma list of Z3D, DD, LVSM+3DFM, Reprojection, '3DFM oracle' (default: all available)",
+        help="comma list of Z3D, DD, LVSM+3DFM, Reprojection, '3DFM oracle' (default: all available), "
+        "and Render+3DFM (only when named)",
     ),
     dd: Path | None = typer.Option(None, "--dd", help="a DD model directory (overrides the bundle's)"),
     lvsm: Path | None = typer.Option(None, "--lvsm", help="an LVSM model directory (overrides the bundle's)"),

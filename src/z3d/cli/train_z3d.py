@@ -222,6 +222,11 @@ def features_command(
         None, "--length", min=1, help="cache this many samples, each a random mined sequence (default: all)"
     ),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace a cache of a different plan"),
+    render_tokens: bool = typer.Option(
+        False,
+        "--render-tokens",
+        help="also the tokens of the targets rendered from the sources (rays_render)",
+    ),
 ) -> None:
     """Encode a scene set with the frozen backbone once: source taps + target tokens per sample."""
     import torch
@@ -255,6 +260,7 @@ def features_command(
                 model, dataset, out, backbone_info=info, shard_size=shard_size, batch_size=batch_size,
                 dtype=dtype, device=device, autocast_dtype=torch.bfloat16 if bf16 else None,  # type: ignore[arg-type]
                 overwrite=overwrite, on_progress=lambda done, _total: progress.update(bar, completed=done),
+                render_tokens=render_tokens,
             )  # fmt: skip
         except ValueError as err:
             raise typer.BadParameter(str(err)) from None

@@ -21,7 +21,11 @@ patch-centre Plücker ray to that token and of every source token's ray to its c
 of the sources' depth reprojected into that patch (log-depth and coverage on a sub-grid of
 cells). ``"rays_warp"`` adds, on top of that, the token-space reprojection: the
 (standardised) target-tap token of the source patch that sees the target patch's surface, and
-a flag saying whether one does. The per-token features are computed outside the DiT (:mod:`z3d.geometry.rays`,
+a flag saying whether one does. ``"rays_render"`` hands over, in the same place, the target-tap
+token of a *rendering* of the target view instead: the sources' pixels forward-warped into
+the target camera by their 3DFM depth (holes filled by the nearest pixel), encoded by the 3DFM
+after the sources as if it were a photograph, so the token already lives in the target's own
+view; the flag becomes the patch's coverage by warped pixels. The per-token features are computed outside the DiT (:mod:`z3d.geometry.rays`,
 :meth:`z3d.model.Z3DModel.camera_geometry`); the DiT only embeds them.
 
 Width = token dim (DECISIONS §9): a narrower DiT cannot fit the velocity of 2048-d tokens.
@@ -48,8 +52,10 @@ from z3d.layers.mlp import Mlp
 from z3d.layers.rope import RotaryEmbedding2D
 from z3d.utils.shapes import check_shapes
 
-CameraConditioning = Literal["pose12", "rays", "rays_prior", "rays_warp"]
-CAMERA_CONDITIONINGS: tuple[str, ...] = ("pose12", "rays", "rays_prior", "rays_warp")
+CameraConditioning = Literal["pose12", "rays", "rays_prior", "rays_warp", "rays_render"]
+CAMERA_CONDITIONINGS: tuple[str, ...] = ("pose12", "rays", "rays_prior", "rays_warp", "rays_render")
+# The conditionings that hand every target token a token of its own view to start from.
+TOKEN_CONDITIONINGS: tuple[str, ...] = ("rays_warp", "rays_render")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -80,8 +86,8 @@ class DiTConfig:
         pose_encoder: the pose encoder; its output width is ``width``.
         camera_conditioning: ``"pose12"`` (the paper: adaLN only), ``"rays"`` (+ per-token
             Plücker rays of targets and sources), ``"rays_prior"`` (+ the reprojected source
-            depth per target token), ``"rays_warp"`` (+ the warped source token); see the
-            module docstring.
+            depth per target token), ``"rays_warp"`` (+ the warped source token),
+            ``"rays_render"`` (+ the token of the rendered target view); see the module docstring.
         prior_cells: cells per patch side of the reprojected-depth prior (``"rays_prior"``).
         prediction: what the final layer's output means. ``"velocity"`` (the paper): it is the
             velocity ``ε − x0``. ``"sample"``: it is the clean tokens ``x̂0``, turned into the
@@ -90,9 +96,10 @@ class DiTConfig:
             velocity loss: the loss is ``|x̂0 − x0|² / σ²``).
         sample_sigma_min: the floor on σ in that conversion (the loss weight is at most its
             inverse square).
-        warp_residual: with ``"rays_warp"`` and ``"sample"``: ``x̂0`` is the warped source
-            token (where a source sees the patch; 0 elsewhere) plus the output, so the
-            zero-initialised model starts as the token-space reprojection and learns a correction.
+        warp_residual: with ``"rays_warp"`` / ``"rays_render"`` and ``"sample"``: ``x̂0`` is the
+            handed-over token (the warped source token where a source sees the patch, 0
+            elsewhere; the rendered view's token everywhere) plus the output, so the
+            zero-initialised model starts as that token and learns a correction.
     """
 
     width: int
@@ -146,9 +153,12 @@ class DiTConfig:
             raise ValueError(f"DiTConfig.prediction: unknown {self.prediction!r} (velocity or sample)")
         if not 0.0 < self.sample_sigma_min <= 1.0:
             raise ValueError(f"DiTConfig.sample_sigma_min must be in (0, 1], got {self.sample_sigma_min}")
-        if self.warp_residual and (self.prediction != "sample" or self.camera_conditioning != "rays_warp"):
+        if self.warp_residual and (
+            self.prediction != "sample" or self.camera_conditioning not in TOKEN_CONDITIONINGS
+        ):
             raise ValueError(
-                "DiTConfig.warp_residual needs prediction='sample' and camera_conditioning='rays_warp', "
+                "DiTConfig.warp_residual needs prediction='sample' and camera_conditioning "
+                f"in {TOKEN_CONDITIONINGS}, "
                 f"got {self.prediction!r} and {self.camera_conditioning!r}"
             )
 
@@ -169,18 +179,18 @@ class DiTConfig:
             return PLUCKER_DIM
         if self.camera_conditioning == "rays_prior":
             return PLUCKER_DIM + prior_dim(self.prior_cells)
-        if self.camera_conditioning == "rays_warp":  # + the warped source token and its validity
+        if self.camera_conditioning in TOKEN_CONDITIONINGS:  # + the handed-over token and its flag
             return PLUCKER_DIM + prior_dim(self.prior_cells) + self.in_dim + 1
         return 0
 
     @property
     def warped_token_slice(self) -> slice:
-        """Where ``"rays_warp"``'s warped source token sits in a target token's geometry features.
+        """Where the handed-over token (``"rays_warp"``, ``"rays_render"``) sits in a target token's features.
 
-        :meth:`z3d.model.Z3DModel.camera_geometry` lays them out as rays, prior, warped token
-        (0 where no source sees the patch), validity flag.
+        :meth:`z3d.model.Z3DModel.camera_geometry` lays them out as rays, prior, token (the
+        warped source token, 0 where no source sees the patch; or the rendered view's), flag.
         """
-        if self.camera_conditioning != "rays_warp":
+        if self.camera_conditioning not in TOKEN_CONDITIONINGS:
             raise ValueError(
                 f"DiTConfig.warped_token_slice: no warped token with {self.camera_conditioning!r}"
             )

@@ -250,6 +250,7 @@ def sigma_band_losses(pipeline: Z3DPipeline, samples, config: DiagnosticsConfig)
             cam_from_world_src=src.cam_from_world[None], K_src=src.K[None],
             cam_from_world_tgt=tgt.cam_from_world[None], K_tgt=tgt.K[None],
             pose_scale=scale, grid=grid, source_depth=source_depth, source_taps=taps,
+            source_images=src.images[None].to(device),
         )  # fmt: skip
         gen = torch.Generator().manual_seed(sample_seed(config.seed, sid))
         noise = torch.randn(x0.shape, generator=gen).to(device)

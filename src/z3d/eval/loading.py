@@ -22,13 +22,16 @@ from z3d.eval.methods import (
     DD,
     LVSM,
     METHOD_NAMES,
+    OPTIONAL_METHOD_NAMES,
     ORACLE,
+    RENDER,
     REPROJECTION,
     Z3D,
     DepthDiffusionMethod,
     EvalMethod,
     LVSMMethod,
     OracleMethod,
+    RenderMethod,
     ReprojectionMethod,
     Z3DMethod,
 )
@@ -111,9 +114,10 @@ def build_methods(
 
     for name in (solver, z3d_solver or solver):
         get_solver(name)  # an unknown solver fails before any model is loaded
-    unknown = [n for n in names if n not in METHOD_NAMES]
+    known = METHOD_NAMES + OPTIONAL_METHOD_NAMES
+    unknown = [n for n in names if n not in known]
     if unknown:
-        raise ValueError(f"methods: unknown {unknown} (known: {', '.join(METHOD_NAMES)})")
+        raise ValueError(f"methods: unknown {unknown} (known: {', '.join(known)})")
     needs = {Z3D: sources.z3d, DD: sources.dd, LVSM: sources.lvsm}
     missing = [n for n in names if n in needs and needs[n] is None]
     if missing:
@@ -143,4 +147,6 @@ def build_methods(
             methods.append(ReprojectionMethod(backbone))
         elif name == ORACLE:
             methods.append(OracleMethod(backbone))
+        elif name == RENDER:
+            methods.append(RenderMethod(backbone))
     return methods, backbone

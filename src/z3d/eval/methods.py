@@ -21,6 +21,13 @@ Methods:
   the targets, holes filled by the nearest observed pixel (§11).
 - ``3DFM oracle`` (:class:`OracleMethod`): the 3DFM on the sources *and the real target
   images*, in one sequence; the same arrangement as LVSM+3DFM with a perfect synthesiser.
+
+On request only (``--methods``, :data:`OPTIONAL_METHOD_NAMES`):
+
+- ``Render+3DFM`` (:class:`RenderMethod`): the sources' pixels forward-warped into the
+  targets by their 3DFM depth (z-buffered, holes filled by the nearest pixel,
+  :func:`z3d.geometry.rays.render_source_views`), then the 3DFM on the sources and these
+  renderings, as LVSM+3DFM with a geometric renderer; what ``"rays_render"`` hands Z3D.
 """
 
 from __future__ import annotations
@@ -37,6 +44,7 @@ from z3d.baselines.lvsm import LVSMPlus3DFM
 from z3d.baselines.reprojection import reproject_to_targets
 from z3d.data.sample import Z3DSample
 from z3d.diffusion.sampling import Solver, get_solver
+from z3d.geometry.rays import render_source_views
 from z3d.model import source_depth_scale
 from z3d.pipeline import Z3DPipeline
 from z3d.utils.runtime import bf16_supported
@@ -47,7 +55,9 @@ __all__ = [
     "EvalMethod",
     "LVSMMethod",
     "MethodOutput",
+    "OPTIONAL_METHOD_NAMES",
     "OracleMethod",
+    "RenderMethod",
     "ReprojectionMethod",
     "Z3DMethod",
     "joint_3dfm_depth",
@@ -56,6 +66,8 @@ __all__ = [
 
 Z3D, DD, LVSM, REPROJECTION, ORACLE = "Z3D", "DD", "LVSM+3DFM", "Reprojection", "3DFM oracle"
 METHOD_NAMES = (Z3D, DD, LVSM, REPROJECTION, ORACLE)
+RENDER = "Render+3DFM"
+OPTIONAL_METHOD_NAMES = (RENDER,)  # evaluated only when asked for by name
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -217,18 +229,26 @@ class LVSMMethod:
         return MethodOutput(depth=out.depth.float().cpu()[0], rgb=out.images.float().cpu()[0].clamp(0, 1))
 
 
-class ReprojectionMethod:
-    """The 3DFM's source depth reprojected into the targets with the given cameras."""
-
-    name, is_oracle, solver = REPROJECTION, False, None
+class _SourceDepthMethod:
+    """A baseline built on the frozen 3DFM alone: its depth of the sources, in the caller's units."""
 
     def __init__(self, backbone: nn.Module, *, bf16: bool = True) -> None:
         self.backbone, self.bf16 = backbone.eval(), bf16
 
+    def source_depth(self, sample: Z3DSample, scale: float) -> torch.Tensor:
+        """The 3DFM's depth of the sources ``[S_src, H, W]``, source 0's median at ``scale``."""
+        return scaled_3dfm_depth(self.backbone, sample.sources.images, scale=scale, bf16=self.bf16)
+
+
+class ReprojectionMethod(_SourceDepthMethod):
+    """The 3DFM's source depth reprojected into the targets with the given cameras."""
+
+    name, is_oracle, solver = REPROJECTION, False, None
+
     def predict(self, sample: Z3DSample, *, scale: float, seed: int) -> MethodOutput:
         del seed
         src, tgt = sample.sources, sample.targets
-        depth = scaled_3dfm_depth(self.backbone, src.images, scale=scale, bf16=self.bf16)  # [S_src, H, W]
+        depth = self.source_depth(sample, scale)  # [S_src, H, W]
         out = reproject_to_targets(
             depth.double(), src.K.double(), src.cam_from_world.double(), tgt.K.double(),
             tgt.cam_from_world.double(),
@@ -236,13 +256,26 @@ class ReprojectionMethod:
         return MethodOutput(depth=out.depth.float(), observed=out.is_observed)
 
 
-class OracleMethod:
+class RenderMethod(_SourceDepthMethod):
+    """The 3DFM on the sources and the targets rendered from them (source pixels warped by their depth)."""
+
+    name, is_oracle, solver = RENDER, False, None
+
+    def predict(self, sample: Z3DSample, *, scale: float, seed: int) -> MethodOutput:
+        del seed
+        src, tgt = sample.sources, sample.targets
+        rendered, depth_tgt = render_source_views(
+            src.images[None], self.source_depth(sample, scale)[None], src.K[None], src.cam_from_world[None],
+            tgt.K[None], tgt.cam_from_world[None], translation_scale=torch.ones(1, dtype=torch.float64),
+        )  # fmt: skip  # [1, S_tgt, 3, H, W], [1, S_tgt, H, W] (the poses' units)
+        out = joint_3dfm_depth(self.backbone, src.images, rendered[0], scale=scale, bf16=self.bf16)
+        return MethodOutput(depth=out, rgb=rendered[0].clamp(0, 1), observed=depth_tgt[0] > 0)
+
+
+class OracleMethod(_SourceDepthMethod):
     """The 3DFM on the real target images (with the sources): an upper bound, not a method."""
 
     name, is_oracle, solver = ORACLE, True, None
-
-    def __init__(self, backbone: nn.Module, *, bf16: bool = True) -> None:
-        self.backbone, self.bf16 = backbone.eval(), bf16
 
     def predict(self, sample: Z3DSample, *, scale: float, seed: int) -> MethodOutput:
         del seed

@@ -12,6 +12,9 @@ invariant to the world frame and to the scene's units.
   source point wins, as the reprojection baseline), then pooled per patch on a ``cells x cells``
   sub-grid: the log of the mean observed depth of each cell and the fraction of its pixels
   that some source point reached (its coverage). Unobserved cells read 0 / 0.
+* :func:`render_source_views`: the same z-buffer carrying the sources' colours, holes filled
+  by the nearest observed pixel: a geometric rendering of every target view, which the 3DFM
+  can encode as if it were a photograph (``"rays_render"``).
 * :func:`warp_source_indices`: the same reprojection in token space: for every target patch,
   the source patch that sees its surface, so a source's own token can be handed to it.
 
@@ -100,12 +103,52 @@ def zbuffer_splat(uv: torch.Tensor, z: torch.Tensor, H: int, W: int) -> torch.Te
     Shapes:
         uv [N, 2] (pixel coordinates, centres at integers), z [N] -> [H, W].
     """
+    return zbuffer_splat_values(uv, z, None, H, W)[0]
+
+
+def zbuffer_splat_values(
+    uv: torch.Tensor, z: torch.Tensor, values: torch.Tensor | None, H: int, W: int
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """:func:`zbuffer_splat`, carrying each winning point's ``values`` (e.g. its colour) along.
+
+    Where several points land on one pixel the nearest wins (ties: any one of them); pixels
+    no point reaches read depth 0 and values 0.
+
+    Shapes:
+        uv [N, 2], z [N], values [K, N] -> depth [H, W], values [K, H, W] (None without values).
+    """
     col, row = torch.round(uv[:, 0]), torch.round(uv[:, 1])
     keep = (z > 0) & torch.isfinite(z) & (col >= 0) & (col < W) & (row >= 0) & (row < H)
     flat = (row[keep] * W + col[keep]).long()
     out = torch.full((H * W,), float("inf"), dtype=z.dtype, device=z.device)
     out = out.scatter_reduce(0, flat, z[keep], reduce="amin")
-    return torch.where(torch.isfinite(out), out, torch.zeros_like(out)).reshape(H, W)
+    depth = torch.where(torch.isfinite(out), out, torch.zeros_like(out)).reshape(H, W)
+    if values is None:
+        return depth, None
+    wins = z[keep] <= out[flat]  # the nearest point of its pixel
+    splat = torch.zeros(values.shape[0], H * W, dtype=values.dtype, device=values.device)
+    splat[:, flat[wins]] = values[:, keep][:, wins]
+    return depth, splat.reshape(-1, H, W)
+
+
+def fill_nearest_values(values: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
+    """Give every unobserved pixel the values of its nearest observed pixel (Euclidean; ties fixed).
+
+    An image without any observed pixel is returned as zeros.
+
+    Shapes:
+        values [K, H, W], observed [H, W] bool -> [K, H, W].
+    """
+    if not bool(observed.any()):
+        return torch.zeros_like(values)
+    if bool(observed.all()):
+        return values.clone()
+    from scipy.ndimage import distance_transform_edt
+
+    _, (rows, cols) = distance_transform_edt((~observed).cpu().numpy(), return_indices=True)  # [H, W] each
+    rows_t = torch.from_numpy(rows.astype("int64")).to(values.device)
+    cols_t = torch.from_numpy(cols.astype("int64")).to(values.device)
+    return values[:, rows_t, cols_t]
 
 
 def _in_reference_frame(cam_from_world: torch.Tensor, ref: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -138,6 +181,74 @@ def reprojected_depth(
         K_tgt [B, S_tgt, 3, 3], cam_from_world_tgt [B, S_tgt, 4, 4], translation_scale [B]
         -> [B, S_tgt, H, W] (0 where no source point landed).
     """
+    return _splat_sources(
+        source_depth,
+        None,
+        K_src,
+        cam_from_world_src,
+        K_tgt,
+        cam_from_world_tgt,
+        translation_scale=translation_scale,
+    )[0]
+
+
+def render_source_views(
+    source_images: torch.Tensor,
+    source_depth: torch.Tensor,
+    K_src: torch.Tensor,
+    cam_from_world_src: torch.Tensor,
+    K_tgt: torch.Tensor,
+    cam_from_world_tgt: torch.Tensor,
+    *,
+    translation_scale: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The sources' pixels forward-warped into every target camera: a geometric rendering.
+
+    Each source pixel is moved to the target pixel its depth puts it at, the nearest point
+    winning (the z-buffer of :func:`reprojected_depth`, so the observed pixels are the same);
+    every pixel no source point reaches (disocclusions, outside every frustum, cracks) takes
+    the colour of its nearest observed pixel, so the image has no holes.
+
+    Returns:
+        ``(images, depth)``: the rendered target images and the reprojected depth
+        (:func:`reprojected_depth`'s, 0 where no source point landed).
+
+    Shapes:
+        source_images [B, S_src, 3, H, W], source_depth [B, S_src, H, W] (normalised units),
+        K_src [B, S_src, 3, 3], cam_from_world_src [B, S_src, 4, 4], K_tgt [B, S_tgt, 3, 3],
+        cam_from_world_tgt [B, S_tgt, 4, 4], translation_scale [B]
+        -> [B, S_tgt, 3, H, W] (source_images' dtype), [B, S_tgt, H, W].
+    """
+    check_shapes(source_images=(source_images, "B S 3 H W"), source_depth=(source_depth, "B S H W"))
+    depth, images = _splat_sources(
+        source_depth, source_images, K_src, cam_from_world_src, K_tgt, cam_from_world_tgt,
+        translation_scale=translation_scale,
+    )  # fmt: skip
+    filled = torch.stack(
+        [
+            torch.stack([fill_nearest_values(im, d > 0) for im, d in zip(ims, ds)])
+            for ims, ds in zip(images, depth)
+        ]
+    )  # [B, S_tgt, 3, H, W]
+    return filled.to(source_images.dtype), depth
+
+
+def _splat_sources(
+    source_depth: torch.Tensor,
+    source_images: torch.Tensor | None,
+    K_src: torch.Tensor,
+    cam_from_world_src: torch.Tensor,
+    K_tgt: torch.Tensor,
+    cam_from_world_tgt: torch.Tensor,
+    *,
+    translation_scale: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Z-buffer every source pixel into every target (depth, and the images when given).
+
+    Shapes:
+        source_depth [B, S_src, H, W], source_images [B, S_src, 3, H, W] -> [B, S_tgt, H, W]
+        float32, [B, S_tgt, 3, H, W] float64 (unfilled: 0 where nothing landed) or None.
+    """
     B, S_src, H, W = source_depth.shape
     S_tgt = cam_from_world_tgt.shape[1]
     ref = cam_from_world_src[:, :1]
@@ -145,6 +256,10 @@ def reprojected_depth(
     tgt_in_ref = _in_reference_frame(cam_from_world_tgt, ref, translation_scale)  # tgt <- ref
     depth = source_depth.double()  # [B, S_src, H, W]
     out = torch.zeros(B, S_tgt, H, W, dtype=torch.float64, device=source_depth.device)
+    images = None
+    if source_images is not None:
+        images = torch.zeros(B, S_tgt, 3, H, W, dtype=torch.float64, device=source_depth.device)
+        colours = source_images.double().permute(0, 2, 1, 3, 4).reshape(B, 3, -1)  # [B, 3, S_src*H*W]
     for b in range(B):
         for t in range(S_tgt):
             uv, z = reproject_depth(
@@ -153,8 +268,11 @@ def reprojected_depth(
             )  # fmt: skip  # [S_src, H, W, 2], [S_src, H, W]
             valid = (depth[b] > 0) & torch.isfinite(depth[b])
             z = torch.where(valid, z, torch.zeros_like(z))
-            out[b, t] = zbuffer_splat(uv.reshape(-1, 2), z.reshape(-1), H, W)
-    return out.float()
+            values = None if images is None else colours[b]
+            out[b, t], splat = zbuffer_splat_values(uv.reshape(-1, 2), z.reshape(-1), values, H, W)
+            if images is not None:
+                images[b, t] = splat
+    return out.float(), images
 
 
 def reprojection_prior(
@@ -192,13 +310,16 @@ def reprojection_prior(
 
 __all__ = [
     "PLUCKER_DIM",
+    "fill_nearest_values",
     "patch_centers",
     "patch_plucker_rays",
     "prior_dim",
     "reprojected_depth",
+    "render_source_views",
     "reprojection_prior",
     "warp_source_indices",
     "zbuffer_splat",
+    "zbuffer_splat_values",
 ]
 
 

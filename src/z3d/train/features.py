@@ -20,6 +20,10 @@ A shard holds, for sample ``i``: ``{i}.source_tap{l}`` ``[S_src, P, C]`` per tap
 intrinsics ``{i}.K_src`` ``[S_src, 3, 3]`` / ``{i}.K_tgt`` ``[S_tgt, 3, 3]`` and the 3DFM's own
 depth of the sources ``{i}.source_depth`` ``[S_src, H, W]`` (decoded from the cached source
 taps, in the 3DFM's units), which the ray and reprojection-prior camera conditionings read.
+A cache written with ``render_tokens=True`` (``z3d features --render-tokens``; its plan and
+index say ``"render_tokens": true``) also holds ``{i}.render_tokens`` ``[S_tgt, P, C]``: the
+``target_tap`` tokens of the target views rendered from the sources
+(:func:`z3d.model.render_target_tokens`, the ``"rays_render"`` conditioning's input).
 An interrupted write is resumed: shards already on disk under the same plan are kept.
 Format-1 caches still load; their samples carry no intrinsics or source depth.
 """
@@ -60,6 +64,7 @@ class CachedFeatures:
         source_taps L x [S_src, P, C]; target_tokens [S_tgt, P, C];
         cam_from_world_src [S_src, 4, 4]; cam_from_world_tgt [S_tgt, 4, 4]; depth_scale [];
         K_src [S_src, 3, 3]; K_tgt [S_tgt, 3, 3]; source_depth [S_src, H, W] (3DFM units);
+        render_tokens [S_tgt, P, C] (the rendered target views' tokens, when cached);
         grid: the patch grid ``(h, w)`` with ``P = h·w``.
     """
 
@@ -72,6 +77,7 @@ class CachedFeatures:
     K_src: torch.Tensor | None = None
     K_tgt: torch.Tensor | None = None
     source_depth: torch.Tensor | None = None
+    render_tokens: torch.Tensor | None = None
 
 
 @torch.no_grad()
@@ -130,6 +136,7 @@ def _add_batch(
     store: torch.dtype,
     device: torch.device | str,
     autocast,
+    render: bool = False,
 ) -> None:
     """Encode one collated batch and add its per-sample tensors to a shard's dict."""
     src, tgt = batch.sources, batch.targets
@@ -138,6 +145,15 @@ def _add_batch(
     with torch.no_grad():
         src_depth = backbone.decode_depth(list(taps), grid=grid).depth.float()  # [B, S_src, H, W]
     scale = source0_depth_scale(src.depth, src.valid)  # [B]
+    rendered = None
+    if render:
+        from z3d.model import render_target_tokens
+
+        with autocast:
+            rendered = render_target_tokens(
+                backbone, src.images.to(device), src_depth, K_src=src.K, cam_from_world_src=src.cam_from_world,
+                K_tgt=tgt.K, cam_from_world_tgt=tgt.cam_from_world, pose_scale=scale,
+            )  # fmt: skip  # [B, S_tgt, P, C]
     for j in range(tokens.shape[0]):
         i = first_index + j
         for tap_idx, tap in enumerate(taps):
@@ -149,6 +165,8 @@ def _add_batch(
         tensors[f"{i}.K_src"] = src.K[j].float().contiguous()
         tensors[f"{i}.K_tgt"] = tgt.K[j].float().contiguous()
         tensors[f"{i}.source_depth"] = src_depth[j].to(torch.float16).cpu().contiguous()
+        if rendered is not None:
+            tensors[f"{i}.render_tokens"] = rendered[j].to(store).cpu().contiguous()
 
 
 def write_feature_cache(
@@ -164,6 +182,7 @@ def write_feature_cache(
     autocast_dtype: torch.dtype | None = None,
     overwrite: bool = False,
     on_progress: Callable[[int, int], None] | None = None,
+    render_tokens: bool = False,
 ) -> Path:
     """Encode every sample of ``dataset`` with the frozen ``backbone`` into a cache at ``out``.
 
@@ -180,6 +199,8 @@ def write_feature_cache(
         autocast_dtype: run the backbone under autocast in this dtype (``None``: full precision).
         overwrite: replace a cache written under a different plan (default: refuse).
         on_progress: called with ``(samples_done, total)`` after every shard.
+        render_tokens: also store the rendered target views' tokens (``"rays_render"``; one
+            more backbone pass of every sample's sources and targets).
 
     Returns:
         ``out``.
@@ -207,6 +228,8 @@ def write_feature_cache(
         "target_tap": backbone.target_tap,
         "token_dim": backbone.token_dim,
     }
+    if render_tokens:  # absent otherwise, so the plans of caches without them are unchanged
+        plan["render_tokens"] = True
     plan_path = out / PLAN_NAME
     if plan_path.is_file():
         old = _read_json(plan_path)
@@ -246,8 +269,9 @@ def write_feature_cache(
             for b0 in range(start, stop, batch_size):
                 batch = collate([dataset[i] for i in range(b0, min(stop, b0 + batch_size))])
                 _add_batch(
-                    tensors, backbone, batch, first_index=b0, store=store, device=device, autocast=autocast
-                )
+                    tensors, backbone, batch, first_index=b0, store=store, device=device, autocast=autocast,
+                    render=render_tokens,
+                )  # fmt: skip
             path.parent.mkdir(parents=True, exist_ok=True)
             with atomic_path(path) as tmp:
                 save_file(
@@ -369,6 +393,7 @@ class FeatureCache(_CachedSamples, Dataset):
             K_src=get("K_src") if has_geometry else None,
             K_tgt=get("K_tgt") if has_geometry else None,
             source_depth=get("source_depth").float() if has_geometry else None,
+            render_tokens=get("render_tokens").float() if self.index.get("render_tokens") else None,
         )
 
 
@@ -392,7 +417,15 @@ class FeatureCaches(_CachedSamples, ConcatDataset):
             raise ValueError("FeatureCaches: need at least one feature cache")
         first = caches[0]
         for other in caches[1:]:
-            for key in ("grid", "tap_layers", "token_dim", "num_sources", "num_targets", "image_size"):
+            for key in (
+                "grid",
+                "tap_layers",
+                "token_dim",
+                "num_sources",
+                "num_targets",
+                "image_size",
+                "render_tokens",
+            ):
                 if first.index.get(key) != other.index.get(key):
                     raise ValueError(
                         f"{other.directory}: field {key!r} is {other.index.get(key)!r}, "

@@ -222,7 +222,8 @@ class Z3DBatch:
         source_images [B, S_src, 3, H, W]; target_images [B, S_tgt, 3, H, W];
         source_taps L x [B, S_src, P, C]; target_tokens [B, S_tgt, P, C];
         cam_from_world_src [B, S_src, 4, 4]; K_src [B, S_src, 3, 3]; K_tgt [B, S_tgt, 3, 3];
-        source_depth [B, S_src, H, W] (the 3DFM's, from a feature cache).
+        source_depth [B, S_src, H, W] (the 3DFM's, from a feature cache); render_tokens
+        [B, S_tgt, P, C] (``"rays_render"``'s, from a feature cache).
     """
 
     positions: tuple[int, ...]
@@ -238,6 +239,7 @@ class Z3DBatch:
     K_src: torch.Tensor | None = None
     K_tgt: torch.Tensor | None = None
     source_depth: torch.Tensor | None = None
+    render_tokens: torch.Tensor | None = None
 
 
 def decoded_log_depth_residual(
@@ -337,13 +339,18 @@ class Z3DTrainModule(nn.Module):
         conditioning = z3d.config.dit.camera_conditioning
         if conditioning == "pose12":
             return None, None
+        if conditioning == "rays_render" and batch.source_taps is not None and batch.render_tokens is None:
+            raise ValueError(
+                "camera_conditioning='rays_render' needs the rendered views' tokens: a feature cache "
+                "written with `z3d features --render-tokens` (or on-the-fly samples)"
+            )
         if batch.K_src is None or batch.K_tgt is None or batch.cam_from_world_src is None:
             raise ValueError(
                 f"camera_conditioning={conditioning!r} needs intrinsics: a feature cache of format 2 "
                 "(rerun `z3d features`) or on-the-fly samples"
             )
         source_depth = batch.source_depth
-        if conditioning in ("rays_prior", "rays_warp") and source_depth is None:
+        if conditioning in ("rays_prior", "rays_warp", "rays_render") and source_depth is None:
             source_depth = z3d.backbone.decode_depth(list(taps), grid=grid).depth.float()  # [B, S_src, H, W]
         return z3d.camera_geometry(
             cam_from_world_src=batch.cam_from_world_src.cpu(), K_src=batch.K_src.cpu(),
@@ -351,6 +358,7 @@ class Z3DTrainModule(nn.Module):
             pose_scale=batch.depth_scale.cpu(), grid=grid,
             source_depth=None if source_depth is None else source_depth.cpu(),
             source_taps=[t.cpu() for t in taps],
+            source_images=batch.source_images, render_tokens=batch.render_tokens,
         )  # fmt: skip
 
 
@@ -453,6 +461,9 @@ class Z3DTask(FrozenBackboneTask):
                 source_depth=(
                     None if first.source_depth is None else torch.stack([f.source_depth for f in feats])
                 ),  # [B, S_src, H, W]
+                render_tokens=(
+                    None if first.render_tokens is None else torch.stack([f.render_tokens for f in feats])
+                ),  # [B, S_tgt, P, C]
             )
         from z3d.data.sample import collate
 
