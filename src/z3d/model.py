@@ -194,14 +194,14 @@ def render_target_tokens(
         [B, S_src, 3, 3], cam_from_world_src [B, S_src, 4, 4], K_tgt [B, S_tgt, 3, 3],
         cam_from_world_tgt [B, S_tgt, 4, 4], pose_scale [B] -> [B, S_tgt, P, C] (float32).
     """
-    device = source_images.device
+    device = next(backbone.parameters()).device
     depth = source_depth.float().cpu()
     median0 = source_depth_scale(depth, depth > 0)  # [B]
     rendered, _ = render_source_views(
         source_images.float().cpu(), depth / median0[:, None, None, None], K_src.cpu(), cam_from_world_src.cpu(),
         K_tgt.cpu(), cam_from_world_tgt.cpu(), translation_scale=1.0 / pose_scale.double().cpu(),
     )  # fmt: skip  # [B, S_tgt, 3, H, W]
-    return encode_target_tokens(backbone, source_images, rendered.to(device))
+    return encode_target_tokens(backbone, source_images.to(device), rendered.to(device))
 
 
 class Z3DModel(FrozenEncoderFlowModel):
@@ -287,7 +287,10 @@ class Z3DModel(FrozenEncoderFlowModel):
                 grid=grid, patch_size=patch, translation_scale=1.0 / pose_scale.double(),
             )  # fmt: skip  # [B, S_tgt, P]
             tokens = source_taps[self.backbone.target_tap]  # [B, S_src, P, C]
-            flat = self.standardizer.normalize(tokens.float()).flatten(1, 2).cpu()  # [B, S_src*P, C]
+            stats_device = self.standardizer.mean.device
+            flat = (
+                self.standardizer.normalize(tokens.float().to(stats_device)).flatten(1, 2).cpu()
+            )  # [B, S_src*P, C]
             B, S_tgt, P = index.shape
             warped = torch.gather(flat, 1, index.reshape(B, S_tgt * P, 1).expand(-1, -1, flat.shape[-1]))
             warped = warped.reshape(B, S_tgt, P, -1) * valid[..., None]  # [B, S_tgt, P, C]
@@ -302,7 +305,10 @@ class Z3DModel(FrozenEncoderFlowModel):
                     self.backbone, source_images, source_depth, K_src=K_src, cam_from_world_src=cam_from_world_src,
                     K_tgt=K_tgt, cam_from_world_tgt=cam_from_world_tgt, pose_scale=pose_scale,
                 )  # fmt: skip  # [B, S_tgt, P, C]
-            rendered = self.standardizer.normalize(render_tokens.float()).cpu()  # [B, S_tgt, P, C]
+            stats_device = self.standardizer.mean.device
+            rendered = self.standardizer.normalize(
+                render_tokens.float().to(stats_device)
+            ).cpu()  # [B, S_tgt, P, C]
             B, S_tgt, H, W = depth_tgt.shape
             h, w = grid
             coverage = (depth_tgt > 0).float().reshape(B, S_tgt, h, patch, w, patch).mean(dim=(3, 5))
