@@ -81,7 +81,7 @@ def test_accumulation_matches_large_batch(tmp_path):
 
 
 @pytest.mark.slow
-def test_two_processes_match_one(tmp_path):
+def test_two_processes_match_one(tmp_path, free_port):
     if shutil.which("accelerate") is None:
         pytest.skip("accelerate CLI not installed")
     script = Path(__file__).with_name("regression_task.py")
@@ -101,6 +101,8 @@ def test_two_processes_match_one(tmp_path):
         "no",
         "--dynamo_backend",
         "no",
+        "--main_process_port",  # not the default 29500: an earlier launch may still hold it
+        str(free_port()),
         str(script),
         "--out",
         str(tmp_path / "two"),
@@ -109,9 +111,8 @@ def test_two_processes_match_one(tmp_path):
     ]
     env = {**os.environ, "CUDA_VISIBLE_DEVICES": ""}
     for name, cmd in (("one", one), ("two", two)):
-        proc = subprocess.run(
-            cmd, check=True, capture_output=True, text=True, timeout=300, cwd=script.parent, env=env
-        )
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=script.parent, env=env)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
         (tmp_path / f"{name}_stdout.txt").write_text(proc.stdout + proc.stderr)
 
     def read(d: str) -> list[float]:

@@ -269,7 +269,7 @@ def test_resume_reproduces_uninterrupted_run(toy, tmp_path):
 
 
 @pytest.mark.slow
-def test_two_processes_match_one(toy, tmp_path):
+def test_two_processes_match_one(toy, tmp_path, free_port):
     if shutil.which("accelerate") is None:
         pytest.skip("accelerate CLI not installed")
     config = _config(toy, features=False, steps=4, batch_size=2)
@@ -278,7 +278,8 @@ def test_two_processes_match_one(toy, tmp_path):
     # starts two, which Accelerator(cpu=True) runs as MULTI_CPU (gloo). See tests/train/test_loop.py.
     cmd = [
         "accelerate", "launch", "--multi_gpu", "--num_processes", "2", "--num_machines", "1",
-        "--mixed_precision", "no", "--dynamo_backend", "no", "-m", "z3d.cli.train_z3d",
+        "--mixed_precision", "no", "--dynamo_backend", "no", "--main_process_port", str(free_port()),
+        "-m", "z3d.cli.train_z3d",
         "--config", str(tmp_path / "two.json"), "--out", str(tmp_path / "two"), "--cpu",
     ]  # fmt: skip
     env = {**os.environ, "CUDA_VISIBLE_DEVICES": "", "OMP_NUM_THREADS": "1"}

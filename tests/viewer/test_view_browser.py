@@ -42,12 +42,6 @@ def _require_browser() -> None:
         pytest.skip(message)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _port_is_free(port: int) -> bool:
     """A new server can listen on ``port``: SO_REUSEADDR (as servers set it) passes TIME_WAIT
     connections left by the browser but, on Linux, never a socket still listening."""
@@ -94,12 +88,12 @@ def _moved(cam_from_world: np.ndarray) -> np.ndarray:
     return step @ cam_from_world
 
 
-def test_view_in_browser_moves_camera_and_predicts(tmp_path):
+def test_view_in_browser_moves_camera_and_predicts(tmp_path, free_port):
     _require_browser()
     from z3d.viewer import browser
     from z3d.viewer.control import wait_until_up
 
-    port, control_port = _free_port(), _free_port()
+    port, control_port = free_port(), free_port()
     steps, samples = 2, 2
     process = _start(
         ["--port", str(port), "--control-port", str(control_port), "--steps", str(steps),

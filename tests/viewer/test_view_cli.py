@@ -51,13 +51,7 @@ def test_port_in_use_is_an_error():
     assert result.exit_code == 2 and f"--port:127.0.0.1:{port}isnotavailable" in _flat(result.output)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def test_checkpoint_that_does_not_load_is_reported_and_served(tmp_path):
+def test_checkpoint_that_does_not_load_is_reported_and_served(tmp_path, free_port):
     if os.environ.get("CI", "").lower() != "true":
         pytest.importorskip("viser", reason="the viewer needs viser (pip install z3d[viewer])")
     from z3d.viewer.control import wait_until_up
@@ -65,7 +59,7 @@ def test_checkpoint_that_does_not_load_is_reported_and_served(tmp_path):
     broken = tmp_path / "broken_model"
     broken.mkdir()
     (broken / "config.json").write_text("{not json")
-    port, control_port = _free_port(), _free_port()
+    port, control_port = free_port(), free_port()
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO_SRC), os.environ.get("PYTHONPATH", "")])}
     process = subprocess.Popen(
         [sys.executable, "-m", "z3d.cli.main", "view", "--model", str(broken), "--port", str(port),
