@@ -221,6 +221,7 @@ def _fastest(
     the least disturbed, and interleaving exposes both kinds to the same load.
     """
     best: dict[bool, dict] = {}
+    fastest_precompute: dict[bool, float] = {}
     matmul = 0.0
     for _ in range(case.repeats):
         seconds = matmul_seconds / case.repeats
@@ -229,8 +230,13 @@ def _fastest(
             timing = time_sampling(case, model, dtype, use_cache=use_cache, device=device)
             if use_cache not in best or timing["total_s"] < best[use_cache]["total_s"]:
                 best[use_cache] = timing
-    for timing in best.values():
-        timing["per_step_s"] = (timing["total_s"] - timing["precompute_s"]) / case.num_steps
+            previous = fastest_precompute.get(use_cache, timing["precompute_s"])
+            fastest_precompute[use_cache] = min(previous, timing["precompute_s"])
+    for use_cache, timing in best.items():
+        # The fastest precompute of all repeats: one disturbed precompute measurement must not
+        # eat the fastest run's step time (on a loaded machine it can exceed that run's steps).
+        timing["precompute_s"] = fastest_precompute[use_cache]
+        timing["per_step_s"] = max(timing["total_s"] - timing["precompute_s"], 0.0) / case.num_steps
     return best, matmul
 
 
@@ -332,6 +338,9 @@ def print_rows(rows: list[dict]) -> None:
     for (case, dtype, cache), r in by_key.items():
         if cache and (case, dtype, False) in by_key:
             off = by_key[(case, dtype, False)]
+            if min(r["per_step_s"], r["s_per_target_view_50_steps"]) <= 0.0:
+                print(f"cache speed-up  {case} {dtype}: not measured (its steps took no measurable time)")
+                continue
             print(
                 f"cache speed-up  {case} {dtype}: per step x{off['per_step_s'] / r['per_step_s']:.2f}, "
                 f"50-step sampling x{off['s_per_target_view_50_steps'] / r['s_per_target_view_50_steps']:.2f}"

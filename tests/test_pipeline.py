@@ -272,3 +272,73 @@ def test_solver_is_passed_to_the_sampler(pipe, image_paths, monkeypatch):
     assert torch.allclose(pipe(image_paths[:1], **kw, solver="heun").depth, heun.depth)  # seeded
     with pytest.raises(ValueError, match="solver.*known: euler, heun, unipc"):
         pipe(image_paths[:1], **kw, solver="ddim")
+
+
+def _untrained_render_pipeline(fill: str) -> Z3DPipeline:
+    """rays_render predicting clean tokens as a correction: untrained, it returns the rendered token."""
+    import dataclasses
+
+    torch.manual_seed(0)
+    backbone = VGGT(vggt_toy_config(embed_dim=32, depth=4, num_heads=2, img_size=56))
+    dit = dataclasses.replace(
+        dit_tiny(64, depth=1, num_heads=2), camera_conditioning="rays_render", prediction="sample", warp_residual=True
+    )  # fmt: skip
+    model = Z3DModel(Z3DConfig(backbone_arch="vggt_toy", dit=dit, fill=fill), backbone)
+    return _RandomFovPipeline(model, preprocess=PreprocessConfig(target_size=56), mixed_precision="no")
+
+
+def test_rendered_fill_decodes_the_rendered_views_other_taps(monkeypatch) -> None:
+    """fill="rendered": the head reads the renderings' other taps beside the model's (replicate: its own)."""
+    import z3d.pipeline as pipeline_module
+
+    captured = []
+    real = pipeline_module.render_target_taps
+
+    def spy(*args, **kwargs):
+        captured.append(real(*args, **kwargs))
+        return captured[-1]
+
+    monkeypatch.setattr(pipeline_module, "render_target_taps", spy)
+    gen = torch.Generator().manual_seed(0)
+    images = torch.rand(2, 3, 56, 56, generator=gen)
+    cams = _cameras(4)
+    kw = dict(
+        targets_cam_from_world=cams[2:],
+        targets_K=_K(2, 56, 56),
+        source_cam_from_world=cams[:2],
+        num_steps=2,
+        seed=0,
+    )
+    decoded = {}
+    for fill in ("rendered", "replicate"):
+        pipe = _untrained_render_pipeline(fill)  # the same weights (seed 0)
+        backbone = pipe.model.backbone
+        real_decode = backbone.decode_depth
+
+        def decode_spy(taps, *, grid, fill=fill, real_decode=real_decode):
+            decoded[fill] = [t.clone() for t in taps]
+            return real_decode(taps, grid=grid)
+
+        monkeypatch.setattr(backbone, "decode_depth", decode_spy)
+        pipe(images, **kw)
+    rendered = captured[-1]  # L x [1, S_tgt, P, C]
+    assert len(rendered) == 4 and rendered[0].shape[:2] == (1, 2)
+    target_tap = backbone.target_tap
+    output = decoded["rendered"][target_tap]  # the model's clean tokens (the same weights, seed, noise)
+    torch.testing.assert_close(output, rendered[target_tap], rtol=0, atol=1e-2)  # untrained: ~ the rendering
+    for k in range(4):  # rendered: the renderings' other taps; replicate: the output everywhere
+        if k != target_tap:
+            torch.testing.assert_close(decoded["rendered"][k], rendered[k], rtol=0, atol=1e-6)
+        torch.testing.assert_close(decoded["replicate"][k], output, rtol=0, atol=1e-6)
+    assert (rendered[0] - output).abs().max() > 1e-3  # so the 1e-6 checks tell the two fills apart
+
+
+def test_rendered_fill_is_refused_where_nothing_is_rendered() -> None:
+    with pytest.raises(ValueError, match="fill 'rendered' needs dit.camera_conditioning 'rays_render'"):
+        Z3DModel(
+            Z3DConfig(backbone_arch="vggt_toy", dit=dit_tiny(64, depth=1, num_heads=2), fill="rendered"),
+            VGGT(vggt_toy_config(embed_dim=32, depth=4, num_heads=2, img_size=56)),
+        )
+    model = _untrained_render_pipeline("rendered").model
+    with pytest.raises(ValueError, match="needs the rendered views' tokens of all 4 taps"):
+        model.decode(torch.zeros(1, 1, 16, 32), grid=(4, 4))

@@ -86,3 +86,26 @@ def test_cli_bundle_packs_models_and_scenes(eval_bundle, eval_world, tmp_path):
         app, ["bundle", "--out", str(tmp_path / "b2"), "--backbone", str(tmp_path / "nowhere")]
     )
     assert result.exit_code != 0 and "nowhere" in result.output
+
+
+def test_bundle_sets_the_z3d_fill(eval_bundle, tmp_path):
+    from typer.testing import CliRunner
+
+    from z3d.cli.main import app
+
+    src = read_bundle(eval_bundle)
+    args = ["bundle", "--backbone", str(src.backbone_dir), "--z3d-1to1", str(src.model_dir("z3d_1to1")),
+            "--lvsm", str(src.model_dir("lvsm"))]  # fmt: skip
+    result = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "zeros"), "--z3d-fill", "zeros"])
+    assert result.exit_code == 0, result.output
+    out = read_bundle(tmp_path / "zeros")
+    assert Z3DPipeline.from_pretrained(out.model_dir("z3d_1to1")).model.config.fill == "zeros"
+    assert Z3DPipeline.from_pretrained(src.model_dir("z3d_1to1")).model.config.fill == "replicate"
+    assert json.loads((out.model_dir("lvsm") / "config.json").read_text()) == json.loads(
+        (src.model_dir("lvsm") / "config.json").read_text()
+    )
+    for fill, message in [("rendered", "--z3d-1to1: Z3DConfig.fill 'rendered' needs dit.camera_conditioning"),
+                          ("nearest", "--z3d-1to1:z3d.fill: 'nearest' is not one of")]:  # fmt: skip
+        result = CliRunner().invoke(app, [*args, "--out", str(tmp_path / fill), "--z3d-fill", fill])
+        assert result.exit_code != 0 and message in " ".join(result.output.split()), result.output
+        assert "Traceback" not in result.output and not (tmp_path / fill).exists()  # nothing half-written

@@ -15,18 +15,20 @@ method does, in the order it happens (paper §3.2–3.3, DECISIONS §1–7):
    frame and units (:meth:`Z3DModel.camera_geometry`).
 4. Flow matching: ``x_σ = (1-σ) x0 + σ ε``, the denoiser predicts ``ε - x0``.
 5. Sampled tokens are de-standardised and decoded by the frozen DPT head, the other taps
-   filled by ``fill`` (DECISIONS §2).
+   filled by ``fill`` (DECISIONS §2; ``"rendered"``: the 3DFM's tokens of the rendered target
+   view, :func:`render_target_taps`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Literal, get_args
 
 import torch
 from torch import nn
 
-from z3d.backbones.base import FillMode, TokenBackbone, fill_taps
+from z3d.backbones.base import FILL_MODES, TokenBackbone, fill_taps
 from z3d.diffusion.dit import DiTConfig
 from z3d.diffusion.flow_model import FrozenEncoderFlowModel
 from z3d.diffusion.schedules import (
@@ -42,6 +44,12 @@ from z3d.geometry.rays import (
 )
 from z3d.utils.shapes import check_shapes
 
+# The DPT taps other than ``target_tap`` when decoding: a tap fill (DECISIONS §2), or
+# ``"rendered"``, the 3DFM's own taps of the target view rendered from the sources (only with
+# ``camera_conditioning="rays_render"``; an inference choice, the training loss refuses it).
+Z3DFill = Literal["replicate", "zeros", "source_mean", "rendered"]
+assert set(get_args(Z3DFill)) == {*FILL_MODES, "rendered"}
+
 
 @dataclass(frozen=True, kw_only=True)
 class Z3DConfig:
@@ -51,13 +59,20 @@ class Z3DConfig:
         backbone_arch: registry name of the backbone family (``z3d.backbones.registry``).
         dit: the denoiser; its width and tap count must match the backbone's tokens.
         flow: flow-matching training and sampling settings.
-        fill: how the DPT taps other than ``target_tap`` are filled when decoding.
+        fill: how the DPT taps other than ``target_tap`` are filled when decoding (``Z3DFill``).
     """
 
     backbone_arch: str = "vggt"
     dit: DiTConfig
     flow: FlowMatchingConfig = field(default_factory=FlowMatchingConfig)
-    fill: FillMode = "replicate"
+    fill: Z3DFill = "replicate"
+
+    def __post_init__(self) -> None:
+        if self.fill == "rendered" and self.dit.camera_conditioning != "rays_render":
+            raise ValueError(
+                f"Z3DConfig.fill 'rendered' needs dit.camera_conditioning 'rays_render' "
+                f"(got {self.dit.camera_conditioning!r}): only that model renders its target views"
+            )
 
 
 def source_depth_scale(depth: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -170,7 +185,7 @@ def encode_target_tokens(
 
 
 @torch.no_grad()
-def render_target_tokens(
+def render_target_taps(
     backbone: TokenBackbone,
     source_images: torch.Tensor,
     source_depth: torch.Tensor,
@@ -180,19 +195,19 @@ def render_target_tokens(
     K_tgt: torch.Tensor,
     cam_from_world_tgt: torch.Tensor,
     pose_scale: torch.Tensor,
-) -> torch.Tensor:
-    """``"rays_render"``'s tokens: each target view rendered from the sources, encoded after them.
+) -> list[torch.Tensor]:
+    """Each target view rendered from the sources, encoded after them: its tokens at every tap.
 
     The sources' pixels are forward-warped into every target camera by the 3DFM's source
     depth (:func:`z3d.geometry.rays.render_source_views`: z-buffered, holes filled by the
     nearest pixel; the depth rescaled so that source 0's median is 1, translations divided by
-    ``pose_scale``, as the prior), and the renderings are encoded as targets are
-    (:func:`encode_target_tokens`: jointly after the sources).
+    ``pose_scale``, as the prior), and the renderings are encoded as targets are (jointly
+    after the sources, source 0 first).
 
     Shapes:
         source_images [B, S_src, 3, H, W], source_depth [B, S_src, H, W] (any units), K_src
         [B, S_src, 3, 3], cam_from_world_src [B, S_src, 4, 4], K_tgt [B, S_tgt, 3, 3],
-        cam_from_world_tgt [B, S_tgt, 4, 4], pose_scale [B] -> [B, S_tgt, P, C] (float32).
+        cam_from_world_tgt [B, S_tgt, 4, 4], pose_scale [B] -> L x [B, S_tgt, P, C] (float32).
     """
     device = next(backbone.parameters()).device
     depth = source_depth.float().cpu()
@@ -201,7 +216,21 @@ def render_target_tokens(
         source_images.float().cpu(), depth / median0[:, None, None, None], K_src.cpu(), cam_from_world_src.cpu(),
         K_tgt.cpu(), cam_from_world_tgt.cpu(), translation_scale=1.0 / pose_scale.double().cpu(),
     )  # fmt: skip  # [B, S_tgt, 3, H, W]
-    return encode_target_tokens(backbone, source_images.to(device), rendered.to(device))
+    num_src = source_images.shape[1]
+    tokens = backbone.encode(torch.cat([source_images.to(device), rendered.to(device)], dim=1))
+    return [t[:, num_src:].float() for t in tokens.patch_taps()]
+
+
+@torch.no_grad()
+def render_target_tokens(
+    backbone: TokenBackbone, source_images: torch.Tensor, source_depth: torch.Tensor, **cameras
+):
+    """``"rays_render"``'s tokens: :func:`render_target_taps` at ``target_tap`` (the same keywords).
+
+    Shapes:
+        as :func:`render_target_taps` -> [B, S_tgt, P, C] (float32).
+    """
+    return render_target_taps(backbone, source_images, source_depth, **cameras)[backbone.target_tap]
 
 
 class Z3DModel(FrozenEncoderFlowModel):
@@ -323,13 +352,31 @@ class Z3DModel(FrozenEncoderFlowModel):
         *,
         grid: tuple[int, int],
         sources: Sequence[torch.Tensor] | None = None,
-        fill: FillMode | None = None,
+        fill: Z3DFill | None = None,
+        rendered_taps: Sequence[torch.Tensor] | None = None,
     ):
-        """Depth (+conf) ``[B, S_tgt, H, W]`` from target tokens at ``target_tap`` via the frozen DPT head."""
-        taps = fill_taps(
-            {self.backbone.target_tap: target_tokens},
-            num_taps=len(self.backbone.tap_layers),
-            fill=fill or self.config.fill,
-            source_taps=sources,
-        )
+        """Depth (+conf) ``[B, S_tgt, H, W]`` from target tokens at ``target_tap`` via the frozen DPT head.
+
+        Args:
+            target_tokens: raw (de-standardised) tokens at ``target_tap``.
+            grid: the patch grid.
+            sources: the sources' tokens of every tap (``fill="source_mean"``).
+            fill: overrides the config's.
+            rendered_taps: the rendered target views' tokens of every tap
+                (:func:`render_target_taps`; ``fill="rendered"``), broadcast over ``B``.
+
+        Shapes:
+            target_tokens [B, S_tgt, P, C], sources L x [B, S_src, P, C], rendered_taps
+            L x [1 or B, S_tgt, P, C].
+        """
+        fill = fill or self.config.fill
+        target_tap, num_taps = self.backbone.target_tap, len(self.backbone.tap_layers)
+        if fill == "rendered":
+            if rendered_taps is None or len(rendered_taps) != num_taps:
+                raise ValueError(f"fill='rendered' needs the rendered views' tokens of all {num_taps} taps")
+            B = target_tokens.shape[0]
+            taps = [t.to(target_tokens).expand(B, *t.shape[1:]) for t in rendered_taps]
+            taps[target_tap] = target_tokens
+        else:
+            taps = fill_taps({target_tap: target_tokens}, num_taps=num_taps, fill=fill, source_taps=sources)
         return self.backbone.decode_depth(taps, grid=grid)

@@ -45,7 +45,7 @@ from z3d.geometry.cameras import (
     validate_finite,
     validate_intrinsics,
 )
-from z3d.model import Z3DConfig, Z3DModel, relative_pose12
+from z3d.model import Z3DConfig, Z3DModel, relative_pose12, render_target_taps
 from z3d.utils.config import config_from_dict, config_to_dict
 from z3d.utils.io import CONFIG_NAME, WEIGHTS_NAME, atomic_dir, read_json_object
 from z3d.utils.runtime import bf16_supported
@@ -225,6 +225,24 @@ def read_pipeline_config(
     config = config_from_dict(Z3DConfig, payload["z3d"], where=f"{path}:z3d")
     preprocess = config_from_dict(PreprocessConfig, payload["preprocess"], where=f"{path}:preprocess")
     return config, preprocess, dict(payload.get("metadata") or {})
+
+
+def set_z3d_fill(payload: dict[str, Any], fill: str, *, where: str = "config.json") -> dict[str, Any]:
+    """A pipeline ``config.json`` payload with ``z3d.fill`` set, checked as loading checks it.
+
+    For :func:`z3d.zoo.write_bundle`'s ``edit_config`` (``z3d bundle --z3d-fill``): the decoding
+    fill is a choice made on a trained model (``Z3DConfig.fill``, ``"rendered"`` only with
+    ``rays_render``).
+    """
+    if payload.get("format") != FORMAT or not isinstance(payload.get("z3d"), dict):
+        raise ValueError(f"{where}: not a Z3D pipeline config (field 'format' must be {FORMAT!r})")
+    z3d = {**payload["z3d"], "fill": fill}
+    try:
+        config_from_dict(Z3DConfig, z3d, where=f"{where}:z3d")
+    except ValueError as err:
+        message = str(err)
+        raise ValueError(message if message.startswith(where) else f"{where}: {message}") from None
+    return {**payload, "z3d": z3d}
 
 
 # -- inputs --------------------------------------------------------------------------------------
@@ -613,11 +631,20 @@ class Z3DPipeline:
         reps = [t.expand(num_samples, *t.shape[1:]) for t in taps]  # L x [N, S_src, P, C]
         src_cams = cams.cam_from_world[0].float().cpu().clone()
         src_cams[:, :3, 3] *= scale
-        tgt_geo, src_geo = model.camera_geometry(
+        cameras = dict(
             cam_from_world_src=(src_pose if src_pose is not None else src_cams.double())[None],
             K_src=src_K[None], cam_from_world_tgt=tgt_pose[None], K_tgt=K_out[None].float(),
-            pose_scale=pose_scale, grid=grid, source_depth=src_pred.depth.float().cpu(),
-            source_taps=[t.cpu() for t in taps], source_images=src_images[None].to(device),
+            pose_scale=pose_scale,
+        )  # fmt: skip
+        rendered = None  # L x [1, S_tgt, P, C]: the rendered targets' tokens ("rays_render")
+        if getattr(model.config.dit, "camera_conditioning", "pose12") == "rays_render":
+            with timed("z3d/render_targets"):
+                rendered = render_target_taps(
+                    backbone, src_images[None].to(device), src_pred.depth.float().cpu(), **cameras
+                )  # fmt: skip
+        tgt_geo, src_geo = model.camera_geometry(
+            **cameras, grid=grid, source_depth=src_pred.depth.float().cpu(), source_taps=[t.cpu() for t in taps],
+            render_tokens=None if rendered is None else rendered[backbone.target_tap],
         )  # fmt: skip  # [1, S_tgt, P, G_tgt], [1, S_src, P, G_src] (None for pose12)
         src_geo = None if src_geo is None else src_geo.to(device).expand(num_samples, *src_geo.shape[1:])
         group, depth_chunks, conf_chunks = self.target_group_size, [], []
@@ -645,7 +672,10 @@ class Z3DPipeline:
                 )
             with timed("z3d/dpt_decode"):
                 target_tokens = model.standardizer.denormalize(x0.float())  # [N, s, P, C]
-                decoded = model.decode(target_tokens, grid=grid, sources=reps)
+                decoded = model.decode(
+                    target_tokens, grid=grid, sources=reps,
+                    rendered_taps=None if rendered is None else [t[:, start:stop] for t in rendered],
+                )  # fmt: skip
             depth_chunks.append(decoded.depth.float().cpu() * scale)  # [N, s, H, W]
             conf_chunks.append(decoded.conf.float().cpu())
             for offset in range(stop - start):

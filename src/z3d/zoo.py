@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass
 from importlib.resources import files
 from pathlib import Path
@@ -153,6 +154,7 @@ def write_bundle(
     models: dict[str, str | Path],
     dtype: torch.dtype | None = torch.float16,
     info: dict[str, Any] | None = None,
+    edit_config: Callable[[str, dict[str, Any]], dict[str, Any]] | None = None,
 ) -> ModelBundle:
     """Make a bundle from a backbone directory and model directories, atomically.
 
@@ -163,6 +165,8 @@ def write_bundle(
             are stored without their ``backbone/``.
         dtype: cast floating weights to this (None keeps them).
         info: extra provenance saved in ``bundle.json``.
+        edit_config: ``(key, config) -> config`` applied to each model's ``config.json`` as it
+            is written (e.g. :func:`z3d.pipeline.set_z3d_fill`); an error leaves nothing behind.
     """
     unknown = sorted(set(models) - set(MODEL_KEYS))
     if unknown:
@@ -171,6 +175,10 @@ def write_bundle(
         _copy_weights(Path(backbone), tmp / BACKBONE_DIR, dtype=dtype)
         for key, directory in models.items():
             _copy_weights(Path(directory), tmp / key, dtype=dtype)
+            if edit_config is not None:
+                config_path = tmp / key / "config.json"
+                edited = edit_config(key, read_json_object(config_path))
+                config_path.write_text(json.dumps(edited, indent=2) + "\n")
         payload = {
             "format": BUNDLE_FORMAT,
             "format_version": 1,

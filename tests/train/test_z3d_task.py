@@ -516,3 +516,18 @@ def test_a_rendered_view_of_source_0_is_source_0(toy):
         K_tgt=src.K[None], cam_from_world_tgt=src.cam_from_world[None], pose_scale=torch.ones(1),
     )  # fmt: skip
     torch.testing.assert_close(tokens, encode_target_tokens(backbone, src.images[None], src.images[None]))
+
+
+def test_training_refuses_the_rendered_fill(tmp_path) -> None:
+    """fill='rendered' is set on a trained model; a run with it is refused before it starts."""
+    base = z3d_toy_stage1(token_dim=64)
+    dit = replace(base.model.dit, camera_conditioning="rays_render")
+    with pytest.raises(ValueError, match="model.fill: 'rendered' is an inference choice"):
+        replace(base, model=replace(base.model, dit=dit, fill="rendered"))
+    from z3d.cli.main import app
+
+    args = ["train", "z3d", "--config", "toy", "--out", str(tmp_path / "run"), "--print-config",
+            "--set", "model.dit.camera_conditioning=rays_render", "--set", "model.fill=rendered"]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code != 0 and "'rendered' is an inference choice" in result.output
+    assert "Traceback" not in result.output and not (tmp_path / "run").exists()

@@ -32,6 +32,20 @@ def pack_scenes(src_root: Path, dst_root: Path, *, split: str = "test") -> list[
     return written
 
 
+def _fill_setter(fill: str):
+    """``edit_config`` for :func:`z3d.zoo.write_bundle`: the Z3D models' decoding fill set."""
+    from z3d.pipeline import set_z3d_fill
+
+    def edit(key: str, payload: dict) -> dict:
+        return (
+            set_z3d_fill(payload, fill, where=f"--z3d-{key.removeprefix('z3d_')}")
+            if key.startswith("z3d_")
+            else payload
+        )
+
+    return edit
+
+
 @one_line_errors
 def bundle(
     out: Path = typer.Option(..., "--out", help="bundle directory to write (non-empty: needs --overwrite)"),
@@ -43,6 +57,9 @@ def bundle(
     lvsm: Path | None = typer.Option(None, "--lvsm", help="LVSM model directory"),
     scenes: Path | None = typer.Option(None, "--scenes", help="mined dataset root whose test scenes to ship"),
     fp16: bool = typer.Option(True, "--fp16/--fp32", help="store floating weights as float16"),
+    z3d_fill: str | None = typer.Option(
+        None, "--z3d-fill", help="the Z3D models' decoding fill: replicate | zeros | source_mean | rendered"
+    ),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace a non-empty --out"),
 ) -> None:
     """Write a model bundle (see z3d.zoo): one backbone, the models, optionally demo scenes."""
@@ -60,7 +77,10 @@ def bundle(
     }  # fmt: skip
     try:
         check_output_dir(out, overwrite=overwrite)
-        result = write_bundle(out, backbone=backbone, models=models, dtype=torch.float16 if fp16 else None)
+        result = write_bundle(
+            out, backbone=backbone, models=models, dtype=torch.float16 if fp16 else None,
+            edit_config=None if z3d_fill is None else _fill_setter(z3d_fill),
+        )  # fmt: skip
         if scenes is not None:
             pack_scenes(scenes, result.root / "scenes")
     except (FileNotFoundError, ValueError) as err:

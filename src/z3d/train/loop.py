@@ -406,6 +406,10 @@ def train(
         _export_ema(task, acc, model, ema, model_dir)
         writer.close()
     acc.wait_for_everyone()
+    # Tear the process group down here, not at interpreter exit: a gloo group left to the exit
+    # handlers can abort a rank after its work is done ("terminate called without an active
+    # exception"), failing a finished launch. A no-op in a single process.
+    acc.end_training()
     return TrainResult(out_dir=out_dir, model_dir=model_dir, history=list(history))
 
 

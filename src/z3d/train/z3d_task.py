@@ -134,6 +134,11 @@ class Z3DTrainConfig:
             )
         if self.effective_batch is not None and self.effective_batch < 1:
             raise ValueError(f"Z3DTrainConfig.effective_batch: must be >= 1, got {self.effective_batch}")
+        if self.model.fill == "rendered":
+            raise ValueError(
+                "Z3DTrainConfig.model.fill: 'rendered' is an inference choice (the feature caches hold one "
+                "rendered tap); train with a tap fill and set it on the trained model (z3d bundle --z3d-fill)"
+            )
 
 
 # -- presets ---------------------------------------------------------------------------------
