@@ -19,7 +19,8 @@
 # the shipped Z3D: features_1to1, z3d_prediction_ablation, features_2to4_1600, z3d_residual_abl_s2;
 # the one shipped before it: features_1to1, features_2to4_1600, z3d_warp_s1, z3d_warp_s2; follow-ups: dd_s1_long,
 # dd_s2_long, z3d_warp_dl10_s1, z3d_warp_dl10_s2; chosen on validation rooms: world_val, world_600,
-# features_1to1_600_6400, z3d_regularisation; DD with the rays: dd_rays_s1, dd_rays_s2; the rendered
+# features_1to1_600_6400, z3d_regularisation; DD with the rays: dd_rays_s1, dd_rays_s2; and an output
+# convolution: dd_conv_s1, dd_conv_s2; the rendered
 # view (the shipped Z3D): features_1to1_render, z3d_render_s1, features_2to4_1600_render, z3d_render_s2;
 # its untrained start: z3d_render_init.
 # BF16=1 encodes the caches under bf16 autocast (only where the CPU has AMX; fp32 elsewhere).
@@ -287,6 +288,18 @@ step_dd_rays_s1() {
 step_dd_rays_s2() {
   train "$R/dd_rays_s2" z3d train dd --preset dd_toy_2to4 --data "$D" --backbone "$BB" --init "$R/dd_rays_s1/model" \
     --out "$R/dd_rays_s2" --threads 1 --steps 600 --set model.dit.camera_conditioning=rays_prior --set train.ckpt_every=100
+}
+
+# DD with the rays, the prior and a 3x3 convolution over its output's patch grid (the per-patch
+# linear output decodes every depth patch on its own): the same budget as dd_rays_s1 / s2.
+step_dd_conv_s1() {
+  train "$R/dd_conv_s1" z3d train dd --data "$D" --backbone "$BB" --out "$R/dd_conv_s1" --threads 1 --steps 2000 \
+    --set model.dit.camera_conditioning=rays_prior --set model.dit.output_conv=true --set train.ckpt_every=100
+}
+step_dd_conv_s2() {
+  train "$R/dd_conv_s2" z3d train dd --preset dd_toy_2to4 --data "$D" --backbone "$BB" --init "$R/dd_conv_s1/model" \
+    --out "$R/dd_conv_s2" --threads 1 --steps 600 --set model.dit.camera_conditioning=rays_prior \
+    --set model.dit.output_conv=true --set train.ckpt_every=100
 }
 
 # The rendered view (rays_render, docs/models.md): the target views rendered from the sources by

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -237,6 +239,36 @@ def test_config_roundtrip(backbone: VGGT, tmp_path) -> None:
         load_depth_diffusion(tmp_path / "dd")  # none recorded, none given
     with pytest.raises(FileNotFoundError, match="config.json"):
         load_depth_diffusion(tmp_path / "missing", backbone=backbone)
+
+
+def test_output_conv_dd_saves_loads_and_reaches_the_depth(backbone: VGGT, tmp_path) -> None:
+    """DD's output convolution: stored with the weights, and once trained it changes the depth."""
+    torch.manual_seed(1)
+    dit = dd_dit_config(width=32, depth=1, num_heads=2, camera_conditioning="rays_prior")
+    model = DepthDiffusionModel(
+        DepthDiffusionConfig(dit=dataclasses.replace(dit, output_conv=True)), backbone
+    ).eval()
+    with torch.no_grad():
+        model.denoiser.final_layer.linear.weight.normal_(std=0.05)
+    src = torch.rand(1, 2, 3, IMG, IMG, generator=torch.Generator().manual_seed(4))
+    src_poses = _poses(1, 2)
+    src_poses[:, 0] = torch.eye(4)
+
+    def predict(m: DepthDiffusionModel) -> torch.Tensor:
+        return m.predict(
+            src, src_poses[:, 0], _poses(1, 2), num_steps=2, generator=torch.Generator().manual_seed(0),
+            cam_from_world_src=src_poses, K_src=_K(1, 2, 40.0), K_tgt=_K(1, 2, 40.0),
+        ).depth  # fmt: skip
+
+    untrained = predict(model)
+    with torch.no_grad():
+        model.denoiser.output_conv.weight.normal_(std=0.05)
+    trained = predict(model)
+    assert (trained - untrained).abs().max() > 1e-4
+    save_depth_diffusion(model, tmp_path / "dd", backbone_dir=None)
+    loaded = load_depth_diffusion(tmp_path / "dd", backbone=backbone)
+    assert loaded.config.dit.output_conv
+    torch.testing.assert_close(predict(loaded), trained, rtol=0, atol=0)
 
 
 # -- camera conditioning ------------------------------------------------------------------------

@@ -336,3 +336,39 @@ def test_the_training_loss_sees_the_predicted_clean_tokens() -> None:
     torch.testing.assert_close(x0_hat, warped, atol=1e-5, rtol=1e-5)  # zero-initialised: the warp
     expected = (((warped - x0) / sigma[:, None, None, None]) ** 2).mean()
     torch.testing.assert_close(loss, expected, atol=1e-5, rtol=1e-5)
+
+
+def test_output_conv_starts_unchanged_and_mixes_neighbouring_patches() -> None:
+    grid = (3, 4)
+    x_t, t, pose12, sources = _inputs(2, 1, 2, grid)
+    plain = _randomize(DiT(_config()))
+    conv = DiT(_config(output_conv=True))
+    missing, unexpected = conv.load_state_dict(plain.state_dict(), strict=False)
+    assert sorted(missing) == ["output_conv.bias", "output_conv.weight"] and not unexpected
+    assert not conv.output_conv.weight.any() and not conv.output_conv.bias.any()  # zero-initialised
+    torch.testing.assert_close(
+        conv(x_t, t, pose12, grid=grid, sources=sources), plain(x_t, t, pose12, grid=grid, sources=sources)
+    )
+
+    # Trained, a patch's output depends on its neighbours' final-layer outputs, only on those
+    # of its own view, and on nothing beyond the 3×3 neighbourhood.
+    with torch.no_grad():
+        conv.output_conv.weight.normal_(std=0.2)
+    out = torch.randn(1, 2, grid[0] * grid[1], WIDTH)
+    mixed = conv._convolve_output(out, grid)
+    bumped = out.clone()
+    bumped[0, 0, 0] += 1.0  # view 0, patch (0, 0)
+    changed = (conv._convolve_output(bumped, grid) - mixed).abs().amax(-1)  # (1, S, P)
+    near = torch.tensor([0, 1, 4, 5])  # (0,0), (0,1), (1,0), (1,1) on the 3×4 grid
+    assert (changed[0, 0, near] > 1e-4).all()
+    far = torch.tensor([p for p in range(12) if p not in near.tolist()])
+    assert (changed[0, 0, far] == 0).all() and (changed[0, 1] == 0).all()
+
+
+def test_output_conv_config_roundtrip() -> None:
+    cfg = _config(output_conv=True)
+    assert config_from_dict(DiTConfig, config_to_dict(cfg)) == cfg
+    # A config written before the field existed reads as without it.
+    old = config_to_dict(_config())
+    old.pop("output_conv")
+    assert config_from_dict(DiTConfig, old).output_conv is False

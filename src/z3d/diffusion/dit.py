@@ -100,6 +100,11 @@ class DiTConfig:
             handed-over token (the warped source token where a source sees the patch, 0
             elsewhere; the rendered view's token everywhere) plus the output, so the
             zero-initialised model starts as that token and learns a correction.
+        output_conv: add a 3×3 convolution over each target view's patch grid to the final
+            layer's output (zero-initialised, so the model starts unchanged). It lets a patch's
+            output see its neighbours' outputs: a per-token linear output decodes every patch on
+            its own, which leaves offsets at patch borders where the signal is the pixels
+            themselves (Depth Diffusion's depth patches).
     """
 
     width: int
@@ -126,6 +131,7 @@ class DiTConfig:
     prediction: Literal["velocity", "sample"] = "velocity"
     sample_sigma_min: float = 0.05
     warp_residual: bool = False
+    output_conv: bool = False
 
     def __post_init__(self) -> None:
         for name in ("width", "depth", "num_heads", "num_taps", "max_views", "frequency_embedding_size"):
@@ -486,6 +492,8 @@ class DiT(nn.Module):
             self.source_geometry_embed = Mlp(config.source_geometry_dim, config.width, config.width)
         self.blocks = nn.ModuleList(DiTBlock(config) for _ in range(config.depth))
         self.final_layer = FinalLayer(config)
+        if config.output_conv:
+            self.output_conv = nn.Conv2d(config.in_dim, config.in_dim, kernel_size=3, padding=1)
         self.initialize_weights()
 
     def initialize_weights(self) -> None:
@@ -502,6 +510,20 @@ class DiT(nn.Module):
         for block in self.blocks:
             block.reset_parameters()
         self.final_layer.reset_parameters()
+        if self.config.output_conv:
+            nn.init.zeros_(self.output_conv.weight)
+            nn.init.zeros_(self.output_conv.bias)
+
+    def _convolve_output(self, out: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+        """``out`` plus the output convolution over each view's patch grid.
+
+        Shapes:
+            out ``[B, S, P, C]`` (row-major over ``grid``) -> ``[B, S, P, C]``.
+        """
+        batch, num_views, num_tokens, channels = out.shape
+        maps = out.reshape(batch * num_views, *grid, channels).permute(0, 3, 1, 2)  # (B·S, C, h, w)
+        mixed = self.output_conv(maps).permute(0, 2, 3, 1).reshape(out.shape)  # (B, S, P, C)
+        return out + mixed
 
     def precompute_context(
         self,
@@ -616,6 +638,8 @@ class DiT(nn.Module):
             else:
                 x = block(x, c, pos, kv)
         out = self.final_layer(x, c, context.layers[-1])  # (B, S_tgt, P, C)
+        if cfg.output_conv:
+            out = self._convolve_output(out, tuple(grid))
         if cfg.prediction == "velocity":
             return out
         x0 = out + target_geometry[..., cfg.warped_token_slice].to(out.dtype) if cfg.warp_residual else out
