@@ -32,6 +32,24 @@ def test_hand_valued_means_and_win_rate() -> None:
     assert c.ci_low <= c.mean_diff <= c.ci_high
 
 
+def test_ratio_of_the_means_and_its_interval() -> None:
+    rng = np.random.default_rng(1)
+    base = rng.uniform(0.2, 0.4, 80)
+    c = paired_comparison(
+        _rows(0.7 * base + rng.normal(0, 0.01, 80), base, b="DD"), a="Z3D", b="DD", metric="abs_rel"
+    )
+    assert c.ratio == pytest.approx(c.mean_a / c.mean_b)
+    assert c.ratio_low < c.ratio < c.ratio_high and c.ratio_low > 0.67 and c.ratio_high < 0.73
+    # The ratio's interval comes from the same resampled pairs as the difference's: with a
+    # constant ratio per pair it collapses onto it, where the difference's still spreads.
+    exact = paired_comparison(_rows(0.5 * base, base, b="DD"), a="Z3D", b="DD", metric="abs_rel")
+    assert exact.ratio_low == pytest.approx(0.5) and exact.ratio_high == pytest.approx(0.5)
+    assert exact.ci_high - exact.ci_low > 0.005
+    # Undefined unless both means are positive.
+    signed = paired_comparison(_rows([-0.1, 0.05], [0.2, 0.3]), a="Z3D", b="Reprojection", metric="abs_rel")
+    assert np.isnan(signed.ratio) and np.isnan(signed.ratio_low)
+
+
 def test_clear_difference_is_significant_in_the_right_direction() -> None:
     rng = np.random.default_rng(0)
     base = rng.uniform(0.2, 0.4, 60)
@@ -111,6 +129,7 @@ def test_cli_compare(tmp_path) -> None:
     assert "Z3D better" in result.output
     saved = json.loads(out.read_text())
     assert saved[0]["label"] == "run" and saved[0]["num_pairs"] == 4 and saved[0]["verdict"] == "Z3D better"
+    assert saved[0]["ratio"] == pytest.approx(0.12 / 0.32)
     missing = CliRunner().invoke(app, ["eval", "compare", str(tmp_path / "nothing")])
     assert missing.exit_code != 0 and "missing" in missing.output
 

@@ -216,7 +216,7 @@ def compare(
         help="take method b from this run instead (e.g. Z3D of another model, same samples)",
     ),
 ) -> None:
-    """Paired comparison of two methods per run: mean difference, 95 % bootstrap CI, win rate."""
+    """Paired comparison of two methods per run: mean difference and ratio of means, 95 % bootstrap CIs, win rate."""
     from z3d.eval.compare import format_comparisons, paired_comparison
     from z3d.eval.runner import SAMPLES_NAME, read_results
     from z3d.utils.io import write_json_atomic

@@ -4,7 +4,9 @@ The tables report plain means; whether one method *beats* another on a few dozen
 needs the per-sample differences. Every method of a run saw the same inputs (same sources,
 targets, seeds), so the samples pair up by ``sample_id`` and the noise of which rooms were
 drawn cancels. Reported: both means, the mean difference ``a - b``, its 95 % percentile
-bootstrap interval over samples (resampling the pairs), and how often ``a`` is better.
+bootstrap interval over samples (resampling the pairs), the ratio of the means ``a / b`` with its
+interval from the same resamples (targets such as "Z3D / DD ≤ 0.70" are ratios), and how often
+``a`` is better.
 """
 
 from __future__ import annotations
@@ -36,6 +38,9 @@ class PairedComparison:
     ci_high: float
     a_better_fraction: float  # share of pairs where a is strictly better (ties count half)
     higher_is_better: bool
+    ratio: float = float("nan")  # mean_a / mean_b (NaN unless both means are positive)
+    ratio_low: float = float("nan")  # 95 % bootstrap interval of the ratio, the same resamples
+    ratio_high: float = float("nan")
 
     @property
     def verdict(self) -> str:
@@ -103,6 +108,14 @@ def paired_comparison(
     picks = rng.integers(0, len(diff), size=(num_bootstrap, len(diff)))  # [R, N]
     boot = diff[picks].mean(axis=1)  # [R]
     low, high = np.percentile(boot, [2.5, 97.5])
+    ratio = ratio_low = ratio_high = float("nan")
+    if values_a.mean() > 0 and values_b.mean() > 0:
+        ratio = float(values_a.mean() / values_b.mean())
+        boot_b = values_b[picks].mean(axis=1)  # [R]
+        defined = boot_b > 0  # a resample of only b's zeros (or negatives) has no ratio
+        if defined.any():
+            boot_ratio = values_a[picks[defined]].mean(axis=1) / boot_b[defined]  # [R']
+            ratio_low, ratio_high = (float(v) for v in np.percentile(boot_ratio, [2.5, 97.5]))
     wins = (diff > 0) if higher else (diff < 0)
     ties = diff == 0
     return PairedComparison(
@@ -118,20 +131,24 @@ def paired_comparison(
         ci_high=float(high),
         a_better_fraction=float((wins.sum() + 0.5 * ties.sum()) / len(diff)),
         higher_is_better=higher,
+        ratio=ratio,
+        ratio_low=ratio_low,
+        ratio_high=ratio_high,
     )
 
 
 def format_comparisons(results: Sequence[tuple[str, PairedComparison]]) -> str:
     """A Markdown table, a row per ``(label, comparison)``."""
     lines = [
-        "| set | metric | n | a | b | mean a | mean b | a − b [95 % CI] | a better in | verdict |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| set | metric | n | a | b | mean a | mean b | a − b [95 % CI] | a / b [95 % CI] | a better in | verdict |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for label, c in results:
         arrow = "↑" if c.higher_is_better else "↓"
+        ratio = "–" if np.isnan(c.ratio) else f"{c.ratio:.3f} [{c.ratio_low:.3f}, {c.ratio_high:.3f}]"
         lines.append(
             f"| {label} | {c.metric} {arrow} | {c.num_pairs} | {c.a} | {c.b} | {c.mean_a:.3f} | {c.mean_b:.3f} | "
-            f"{c.mean_diff:+.3f} [{c.ci_low:+.3f}, {c.ci_high:+.3f}] | {100 * c.a_better_fraction:.0f} % | "
-            f"{c.verdict} |"
+            f"{c.mean_diff:+.3f} [{c.ci_low:+.3f}, {c.ci_high:+.3f}] | {ratio} | "
+            f"{100 * c.a_better_fraction:.0f} % | {c.verdict} |"
         )
     return "\n".join(lines) + "\n"
