@@ -316,10 +316,7 @@ class Z3DModel(FrozenEncoderFlowModel):
                 grid=grid, patch_size=patch, translation_scale=1.0 / pose_scale.double(),
             )  # fmt: skip  # [B, S_tgt, P]
             tokens = source_taps[self.backbone.target_tap]  # [B, S_src, P, C]
-            stats_device = self.standardizer.mean.device
-            flat = (
-                self.standardizer.normalize(tokens.float().to(stats_device)).flatten(1, 2).cpu()
-            )  # [B, S_src*P, C]
+            flat = self._standardized_on_cpu(tokens).flatten(1, 2)  # [B, S_src*P, C]
             B, S_tgt, P = index.shape
             warped = torch.gather(flat, 1, index.reshape(B, S_tgt * P, 1).expand(-1, -1, flat.shape[-1]))
             warped = warped.reshape(B, S_tgt, P, -1) * valid[..., None]  # [B, S_tgt, P, C]
@@ -334,16 +331,17 @@ class Z3DModel(FrozenEncoderFlowModel):
                     self.backbone, source_images, source_depth, K_src=K_src, cam_from_world_src=cam_from_world_src,
                     K_tgt=K_tgt, cam_from_world_tgt=cam_from_world_tgt, pose_scale=pose_scale,
                 )  # fmt: skip  # [B, S_tgt, P, C]
-            stats_device = self.standardizer.mean.device
-            rendered = self.standardizer.normalize(
-                render_tokens.float().to(stats_device)
-            ).cpu()  # [B, S_tgt, P, C]
-            B, S_tgt, H, W = depth_tgt.shape
-            h, w = grid
-            coverage = (depth_tgt > 0).float().reshape(B, S_tgt, h, patch, w, patch).mean(dim=(3, 5))
-            coverage = coverage.reshape(B, S_tgt, h * w, 1)  # [B, S_tgt, P, 1]
+            rendered = self._standardized_on_cpu(render_tokens)  # [B, S_tgt, P, C]
+            # The patch's coverage by warped pixels: the prior's coverage of one cell per patch.
+            coverage = reprojection_prior(depth_tgt, grid=grid, patch_size=patch, cells=1)[
+                ..., 1:
+            ]  # [B, S_tgt, P, 1]
             target = torch.cat([target, rendered.to(target.dtype), coverage.to(target.dtype)], dim=-1)
         return target, src_rays
+
+    def _standardized_on_cpu(self, tokens: torch.Tensor) -> torch.Tensor:
+        """Raw tokens standardised as the targets are (on the statistics' device), back on the CPU."""
+        return self.standardizer.normalize(tokens.float().to(self.standardizer.mean.device)).cpu()
 
     @torch.no_grad()
     def decode(

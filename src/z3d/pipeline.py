@@ -620,8 +620,8 @@ class Z3DPipeline:
         _check_translations(pose12, names)
         src_K = cams.K[0].float().cpu().clone()
         src_K[:, :2, 2] -= 0.5  # VGGT's principal point (W/2, H/2) -> integer pixel centres
-        pose12_only = getattr(model.config.dit, "camera_conditioning", "pose12") == "pose12"
-        if pose12_only and fov_tolerance is not None:
+        conditioning = model.config.dit.camera_conditioning
+        if conditioning == "pose12" and fov_tolerance is not None:
             size = (int(src_images.shape[-2]), int(src_images.shape[-1]))
             _check_field_of_view(K_out, src_K, size, names, tolerance=fov_tolerance)
         # Noise is drawn on the CPU so that a seed gives the same samples on every device; one
@@ -637,7 +637,7 @@ class Z3DPipeline:
             pose_scale=pose_scale,
         )  # fmt: skip
         rendered = None  # L x [1, S_tgt, P, C]: the rendered targets' tokens ("rays_render")
-        if getattr(model.config.dit, "camera_conditioning", "pose12") == "rays_render":
+        if conditioning == "rays_render":
             with timed("z3d/render_targets"):
                 rendered = render_target_taps(
                     backbone, src_images[None].to(device), src_pred.depth.float().cpu(), **cameras

@@ -225,11 +225,8 @@ def render_source_views(
         translation_scale=translation_scale,
     )  # fmt: skip
     filled = torch.stack(
-        [
-            torch.stack([fill_nearest_values(im, d > 0) for im, d in zip(ims, ds)])
-            for ims, ds in zip(images, depth)
-        ]
-    )  # [B, S_tgt, 3, H, W]
+        [fill_nearest_values(im, d > 0) for im, d in zip(images.flatten(0, 1), depth.flatten(0, 1))]
+    ).reshape(images.shape)  # [B, S_tgt, 3, H, W]
     return filled.to(source_images.dtype), depth
 
 
