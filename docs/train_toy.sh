@@ -20,7 +20,8 @@
 # the one shipped before it: features_1to1, features_2to4_1600, z3d_warp_s1, z3d_warp_s2; follow-ups: dd_s1_long,
 # dd_s2_long, z3d_warp_dl10_s1, z3d_warp_dl10_s2; chosen on validation rooms: world_val, world_600,
 # features_1to1_600_6400, z3d_regularisation; DD with the rays: dd_rays_s1, dd_rays_s2; and an output
-# convolution: dd_conv_s1, dd_conv_s2; the rendered
+# convolution: dd_conv_s1, dd_conv_s2; and the rendered view's depth: dd_render_s1, dd_render_s2 (at Z3D's
+# recipe: dd_render400_s1, dd_render400_s2; untrained: dd_render_init); the rendered
 # view (the shipped Z3D): features_1to1_render, z3d_render_s1, features_2to4_1600_render, z3d_render_s2;
 # its untrained start: z3d_render_init.
 # BF16=1 encodes the caches under bf16 autocast (only where the CPU has AMX; fp32 elsewhere).
@@ -300,6 +301,36 @@ step_dd_conv_s2() {
   train "$R/dd_conv_s2" z3d train dd --preset dd_toy_2to4 --data "$D" --backbone "$BB" --init "$R/dd_conv_s1/model" \
     --out "$R/dd_conv_s2" --threads 1 --steps 600 --set model.dit.camera_conditioning=rays_prior \
     --set model.dit.output_conv=true --set train.ckpt_every=100
+}
+
+# DD handed the rendered view too (the non-Z3D-specific part of rays_render: the 3DFM's depth of the
+# target rendered from the sources, a depth patch, never a 3DFM token), predicting the clean patches as
+# a correction of it, with the rays, the prior and the output convolution: dd_conv's budget.
+DD_RENDER=(--set model.dit.camera_conditioning=rays_render --set model.dit.prediction=sample
+  --set model.dit.warp_residual=true --set model.dit.output_conv=true --set train.ckpt_every=100)
+step_dd_render_s1() {
+  train "$R/dd_render_s1" z3d train dd --data "$D" --backbone "$BB" --out "$R/dd_render_s1" --threads 1 --steps 2000 \
+    "${DD_RENDER[@]}"
+}
+step_dd_render_s2() {
+  train "$R/dd_render_s2" z3d train dd --preset dd_toy_2to4 --data "$D" --backbone "$BB" --init "$R/dd_render_s1/model" \
+    --out "$R/dd_render_s2" --threads 1 --steps 600 "${DD_RENDER[@]}"
+}
+# Its untrained start (one step at lr 0: the zero-initialised correction returns the rendering's
+# 3DFM depth, Render+3DFM's), the reference its training is measured against.
+step_dd_render_init() {
+  train "$R/dd_render_init" z3d train dd --data "$D" --backbone "$BB" --out "$R/dd_render_init" --threads 1 \
+    --steps 1 --set train.optim.lr=0.0 "${DD_RENDER[@]}"
+}
+# The same DD at Z3D's rays_render recipe (400 stage-1 steps, EMA 0.99, then 600 stage-2 steps):
+# at 2000 stage-1 steps it ends worse than its untrained start, as Z3D's longer runs did.
+step_dd_render400_s1() {
+  train "$R/dd_render400_s1" z3d train dd --data "$D" --backbone "$BB" --out "$R/dd_render400_s1" --threads 1 \
+    --steps 400 --set train.ema_decay=0.99 "${DD_RENDER[@]}"
+}
+step_dd_render400_s2() {
+  train "$R/dd_render400_s2" z3d train dd --preset dd_toy_2to4 --data "$D" --backbone "$BB" \
+    --init "$R/dd_render400_s1/model" --out "$R/dd_render400_s2" --threads 1 --steps 600 "${DD_RENDER[@]}"
 }
 
 # The rendered view (rays_render, docs/models.md): the target views rendered from the sources by

@@ -342,3 +342,49 @@ def test_rendered_fill_is_refused_where_nothing_is_rendered() -> None:
     model = _untrained_render_pipeline("rendered").model
     with pytest.raises(ValueError, match="needs the rendered views' tokens of all 4 taps"):
         model.decode(torch.zeros(1, 1, 16, 32), grid=(4, 4))
+
+
+def test_reprojected_depth_and_seen_tolerance(image_paths) -> None:
+    """The prediction carries the sources' z-buffered depth; seen_tolerance snaps agreeing samples to it."""
+    import dataclasses
+
+    pipe = tiny_pipeline()
+    cams = _cameras(3)
+    kw = dict(targets_cam_from_world=cams[:1], targets_K=_K(1), source_cam_from_world=cams[:1], num_steps=2,
+              num_samples=2, metric_scale=3.0)  # fmt: skip
+    plain = pipe(image_paths[:1], **kw)  # the target is source 0
+    r = plain.reprojected_depth
+    # Source 0 lands on most of itself (the random 3DFM's own K differs from the target's) at its
+    # own depth, in the caller's units.
+    assert r.shape == plain.depth.shape and (r > 0).float().mean() > 0.6
+    seen = r > 0
+    ratio = float(r[seen].median() / plain.source_depth[0].median())
+    assert abs(ratio - 1) < 0.05
+    turned = (
+        torch.diag(torch.tensor([-1.0, 1.0, -1.0, 1.0], dtype=torch.float64)) @ cams[:1]
+    )  # 180° about its y
+    away = pipe(image_paths[:1], **{**kw, "targets_cam_from_world": turned})  # nothing lands
+    assert float(away.reprojected_depth.abs().max()) == 0.0
+    tol = 0.5
+    pipe.model.config = dataclasses.replace(pipe.model.config, seen_tolerance=tol)
+    snapped = pipe(image_paths[:1], **kw)
+    samples = plain.depth_samples
+    agree = seen[None] & ((samples - r[None]).abs() <= tol * r[None])
+    assert 0 < int(agree.sum()) < agree.numel()
+    torch.testing.assert_close(snapped.depth_samples, torch.where(agree, r[None], samples))
+    torch.testing.assert_close(snapped.reprojected_depth, r)
+
+
+def test_keep_seen_depth_and_its_config() -> None:
+    from z3d.model import keep_seen_depth
+
+    samples = torch.tensor([[[[1.0, 2.0, 3.0, 4.0]]], [[[1.5, 2.0, 3.3, 9.0]]]])  # [N=2, S=1, H=1, W=4]
+    reprojected = torch.tensor([[[1.05, 0.0, 3.0, 5.0]]])  # pixel 1: nothing landed
+    out = keep_seen_depth(samples, reprojected, 0.1)
+    expected = torch.tensor([[[[1.05, 2.0, 3.0, 4.0]]], [[[1.5, 2.0, 3.0, 9.0]]]])
+    torch.testing.assert_close(out, expected)
+    dit = dit_tiny(64, depth=1, num_heads=2)
+    for bad in (0.0, -1.0, float("inf"), True):
+        with pytest.raises(ValueError, match="seen_tolerance"):
+            Z3DConfig(backbone_arch="vggt_toy", dit=dit, seen_tolerance=bad)
+    assert Z3DConfig(backbone_arch="vggt_toy", dit=dit, seen_tolerance=0.1).seen_tolerance == 0.1

@@ -109,3 +109,22 @@ def test_bundle_sets_the_z3d_fill(eval_bundle, tmp_path):
         result = CliRunner().invoke(app, [*args, "--out", str(tmp_path / fill), "--z3d-fill", fill])
         assert result.exit_code != 0 and message in " ".join(result.output.split()), result.output
         assert "Traceback" not in result.output and not (tmp_path / fill).exists()  # nothing half-written
+
+
+def test_bundle_sets_the_z3d_seen_tolerance(eval_bundle, tmp_path):
+    from typer.testing import CliRunner
+
+    from z3d.cli.main import app
+
+    src = read_bundle(eval_bundle)
+    args = ["bundle", "--backbone", str(src.backbone_dir), "--z3d-1to1", str(src.model_dir("z3d_1to1"))]
+    result = CliRunner().invoke(
+        app, [*args, "--out", str(tmp_path / "st"), "--z3d-seen-tolerance", "0.1", "--z3d-fill", "zeros"]
+    )
+    assert result.exit_code == 0, result.output
+    config = Z3DPipeline.from_pretrained(read_bundle(tmp_path / "st").model_dir("z3d_1to1")).model.config
+    assert config.seen_tolerance == 0.1 and config.fill == "zeros"
+    assert Z3DPipeline.from_pretrained(src.model_dir("z3d_1to1")).model.config.seen_tolerance is None
+    result = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "bad"), "--z3d-seen-tolerance", "-1"])
+    assert result.exit_code != 0 and "seen_tolerance" in result.output and "Traceback" not in result.output
+    assert not (tmp_path / "bad").exists()

@@ -60,14 +60,28 @@ class Z3DConfig:
         dit: the denoiser; its width and tap count must match the backbone's tokens.
         flow: flow-matching training and sampling settings.
         fill: how the DPT taps other than ``target_tap`` are filled when decoding (``Z3DFill``).
+        seen_tolerance: ``None`` (the paper: the decoded depth as it is), or a relative
+            tolerance: where a source's 3DFM depth, z-buffered into the target, lands on a
+            pixel and a sample's depth there is within this fraction of it, the sample takes
+            the reprojected depth (:func:`keep_seen_depth`; an inference choice on a trained
+            model, like ``fill``).
     """
 
     backbone_arch: str = "vggt"
     dit: DiTConfig
     flow: FlowMatchingConfig = field(default_factory=FlowMatchingConfig)
     fill: Z3DFill = "replicate"
+    seen_tolerance: float | None = None
 
     def __post_init__(self) -> None:
+        if self.seen_tolerance is not None and not (
+            isinstance(self.seen_tolerance, int | float)
+            and not isinstance(self.seen_tolerance, bool)
+            and 0 < self.seen_tolerance < float("inf")
+        ):
+            raise ValueError(
+                f"Z3DConfig.seen_tolerance: expected None or a number > 0, got {self.seen_tolerance!r}"
+            )
         if self.fill == "rendered" and self.dit.camera_conditioning != "rays_render":
             raise ValueError(
                 f"Z3DConfig.fill 'rendered' needs dit.camera_conditioning 'rays_render' "
@@ -84,6 +98,25 @@ def source_depth_scale(depth: torch.Tensor, valid: torch.Tensor) -> torch.Tensor
             raise ValueError("source depth: source view 0 has no valid depth to set the pose scale")
         scales.append(values.median())
     return torch.stack(scales)
+
+
+def keep_seen_depth(samples: torch.Tensor, reprojected: torch.Tensor, tolerance: float) -> torch.Tensor:
+    """Each sample's depth, with the sources' reprojected depth where the two agree.
+
+    A target pixel that a source point lands on (``reprojected > 0``) keeps the reprojected
+    depth when the sample's depth is within ``tolerance`` of it, relatively
+    (``|d - r| <= tolerance * r``): the sample already put the surface the source sees there,
+    and the source's own 3DFM depth of it is sharper than a second reading through the head.
+    Where they disagree (the source's point is hidden in the target, or shows through a crack
+    of a nearer surface) and where no point landed, the sample's depth is kept.
+
+    Shapes:
+        samples [N, S_tgt, H, W], reprojected [S_tgt, H, W] (0 where nothing landed) -> [N, S_tgt, H, W].
+    """
+    check_shapes(samples=(samples, "N S H W"), reprojected=(reprojected, "S H W"))
+    r = reprojected.to(samples.dtype)[None]  # [1, S_tgt, H, W]
+    agree = (r > 0) & torch.isfinite(r) & ((samples - r).abs() <= tolerance * r)
+    return torch.where(agree, r, samples)
 
 
 def relative_pose12(
@@ -157,6 +190,30 @@ def ray_conditioning(
 
 
 @torch.no_grad()
+def with_rendered_view(
+    target: torch.Tensor,
+    rendered: torch.Tensor,
+    depth_tgt: torch.Tensor,
+    *,
+    grid: tuple[int, int],
+    patch_size: int,
+) -> torch.Tensor:
+    """``"rays_render"``'s target features: the rays and prior, the rendered view's token, its coverage.
+
+    ``rendered`` is the rendered target view's token (standardised as the denoiser's signal:
+    Z3D's 3DFM token, DD's depth patch); the coverage is the share of the patch's pixels that a
+    warped source pixel landed on (the prior's coverage of one cell per patch).
+
+    Shapes:
+        target [B, S_tgt, P, G], rendered [B, S_tgt, P, C], depth_tgt [B, S_tgt, H, W]
+        -> [B, S_tgt, P, G + C + 1].
+    """
+    coverage = reprojection_prior(depth_tgt, grid=grid, patch_size=patch_size, cells=1)[
+        ..., 1:
+    ]  # [B, S_tgt, P, 1]
+    return torch.cat([target, rendered.to(target.dtype), coverage.to(target.dtype)], dim=-1)
+
+
 def encode_source_tokens(
     backbone: TokenBackbone, src_images: torch.Tensor
 ) -> tuple[list[torch.Tensor], tuple[int, int]]:
@@ -184,9 +241,7 @@ def encode_target_tokens(
     return tokens.patch_taps()[backbone.target_tap][:, num_src:].float()
 
 
-@torch.no_grad()
-def render_target_taps(
-    backbone: TokenBackbone,
+def render_target_views(
     source_images: torch.Tensor,
     source_depth: torch.Tensor,
     *,
@@ -195,14 +250,38 @@ def render_target_taps(
     K_tgt: torch.Tensor,
     cam_from_world_tgt: torch.Tensor,
     pose_scale: torch.Tensor,
+) -> torch.Tensor:
+    """Each target view rendered from the sources (on the CPU), as ``rays_render`` renders it.
+
+    :func:`z3d.geometry.rays.render_source_views` with the prior's normalisation: the source
+    depth rescaled so that source 0's median is 1, translations divided by ``pose_scale``.
+
+    Shapes:
+        source_images [B, S_src, 3, H, W], source_depth [B, S_src, H, W] (any units), K_src
+        [B, S_src, 3, 3], cam_from_world_src [B, S_src, 4, 4], K_tgt [B, S_tgt, 3, 3],
+        cam_from_world_tgt [B, S_tgt, 4, 4], pose_scale [B] -> [B, S_tgt, 3, H, W] float32.
+    """
+    depth = source_depth.float().cpu()
+    median0 = source_depth_scale(depth, depth > 0)  # [B]
+    rendered, _ = render_source_views(
+        source_images.float().cpu(), depth / median0[:, None, None, None], K_src.cpu(), cam_from_world_src.cpu(),
+        K_tgt.cpu(), cam_from_world_tgt.cpu(), translation_scale=1.0 / pose_scale.double().cpu(),
+    )  # fmt: skip
+    return rendered
+
+
+@torch.no_grad()
+def render_target_taps(
+    backbone: TokenBackbone, source_images: torch.Tensor, source_depth: torch.Tensor, **cameras: torch.Tensor
 ) -> list[torch.Tensor]:
     """Each target view rendered from the sources, encoded after them: its tokens at every tap.
 
     The sources' pixels are forward-warped into every target camera by the 3DFM's source
     depth (:func:`z3d.geometry.rays.render_source_views`: z-buffered, holes filled by the
     nearest pixel; the depth rescaled so that source 0's median is 1, translations divided by
-    ``pose_scale``, as the prior), and the renderings are encoded as targets are (jointly
-    after the sources, source 0 first).
+    ``pose_scale``, as the prior; :func:`render_target_views`, whose keywords ``cameras`` are:
+    ``K_src``, ``cam_from_world_src``, ``K_tgt``, ``cam_from_world_tgt``, ``pose_scale``), and
+    the renderings are encoded as targets are (jointly after the sources, source 0 first).
 
     Shapes:
         source_images [B, S_src, 3, H, W], source_depth [B, S_src, H, W] (any units), K_src
@@ -210,12 +289,7 @@ def render_target_taps(
         cam_from_world_tgt [B, S_tgt, 4, 4], pose_scale [B] -> L x [B, S_tgt, P, C] (float32).
     """
     device = next(backbone.parameters()).device
-    depth = source_depth.float().cpu()
-    median0 = source_depth_scale(depth, depth > 0)  # [B]
-    rendered, _ = render_source_views(
-        source_images.float().cpu(), depth / median0[:, None, None, None], K_src.cpu(), cam_from_world_src.cpu(),
-        K_tgt.cpu(), cam_from_world_tgt.cpu(), translation_scale=1.0 / pose_scale.double().cpu(),
-    )  # fmt: skip  # [B, S_tgt, 3, H, W]
+    rendered = render_target_views(source_images, source_depth, **cameras)  # [B, S_tgt, 3, H, W]
     num_src = source_images.shape[1]
     tokens = backbone.encode(torch.cat([source_images.to(device), rendered.to(device)], dim=1))
     return [t[:, num_src:].float() for t in tokens.patch_taps()]
@@ -331,12 +405,9 @@ class Z3DModel(FrozenEncoderFlowModel):
                     self.backbone, source_images, source_depth, K_src=K_src, cam_from_world_src=cam_from_world_src,
                     K_tgt=K_tgt, cam_from_world_tgt=cam_from_world_tgt, pose_scale=pose_scale,
                 )  # fmt: skip  # [B, S_tgt, P, C]
-            rendered = self._standardized_on_cpu(render_tokens)  # [B, S_tgt, P, C]
-            # The patch's coverage by warped pixels: the prior's coverage of one cell per patch.
-            coverage = reprojection_prior(depth_tgt, grid=grid, patch_size=patch, cells=1)[
-                ..., 1:
-            ]  # [B, S_tgt, P, 1]
-            target = torch.cat([target, rendered.to(target.dtype), coverage.to(target.dtype)], dim=-1)
+            target = with_rendered_view(
+                target, self._standardized_on_cpu(render_tokens), depth_tgt, grid=grid, patch_size=patch
+            )  # fmt: skip
         return target, src_rays
 
     def _standardized_on_cpu(self, tokens: torch.Tensor) -> torch.Tensor:

@@ -45,7 +45,8 @@ from z3d.geometry.cameras import (
     validate_finite,
     validate_intrinsics,
 )
-from z3d.model import Z3DConfig, Z3DModel, relative_pose12, render_target_taps
+from z3d.geometry.rays import reprojected_depth
+from z3d.model import Z3DConfig, Z3DModel, keep_seen_depth, relative_pose12, render_target_taps
 from z3d.utils.config import config_from_dict, config_to_dict
 from z3d.utils.io import CONFIG_NAME, WEIGHTS_NAME, atomic_dir, read_json_object
 from z3d.utils.runtime import bf16_supported
@@ -96,9 +97,12 @@ class Z3DPrediction:
         scale: caller units per 3DFM unit (depth in the 3DFM's units times ``scale``).
         scale_source: which input set the scale (DECISIONS §5 order).
         image_size: ``(H, W)`` of every depth map.
+        reprojected_depth: the sources' 3DFM depth z-buffered into every target (the
+            reprojection baseline's before its hole filling), 0 where no source point landed;
+            with ``Z3DConfig.seen_tolerance`` the samples take it where they agree with it.
 
     Shapes:
-        depth, depth_std, depth_conf [S_tgt, H, W]; depth_samples [N, S_tgt, H, W];
+        depth, depth_std, depth_conf, reprojected_depth [S_tgt, H, W]; depth_samples [N, S_tgt, H, W];
         targets_K [S_tgt, 3, 3]; targets_cam_from_world [S_tgt, 4, 4];
         source_depth, source_depth_conf [S_src, H, W]; source_cam_from_world [S_src, 4, 4];
         source_K [S_src, 3, 3].
@@ -117,6 +121,7 @@ class Z3DPrediction:
     scale: float
     scale_source: ScaleSource
     image_size: tuple[int, int]
+    reprojected_depth: torch.Tensor
 
 
 # -- preprocessing geometry -------------------------------------------------------------------
@@ -227,16 +232,16 @@ def read_pipeline_config(
     return config, preprocess, dict(payload.get("metadata") or {})
 
 
-def set_z3d_fill(payload: dict[str, Any], fill: str, *, where: str = "config.json") -> dict[str, Any]:
-    """A pipeline ``config.json`` payload with ``z3d.fill`` set, checked as loading checks it.
+def set_z3d_options(payload: dict[str, Any], *, where: str = "config.json", **options: Any) -> dict[str, Any]:
+    """A pipeline ``config.json`` payload with ``z3d`` fields set, checked as loading checks it.
 
-    For :func:`z3d.zoo.write_bundle`'s ``edit_config`` (``z3d bundle --z3d-fill``): the decoding
-    fill is a choice made on a trained model (``Z3DConfig.fill``, ``"rendered"`` only with
-    ``rays_render``).
+    For :func:`z3d.zoo.write_bundle`'s ``edit_config`` (``z3d bundle --z3d-fill`` /
+    ``--z3d-seen-tolerance``): the inference choices made on a trained model
+    (``Z3DConfig.fill``, ``"rendered"`` only with ``rays_render``; ``Z3DConfig.seen_tolerance``).
     """
     if payload.get("format") != FORMAT or not isinstance(payload.get("z3d"), dict):
         raise ValueError(f"{where}: not a Z3D pipeline config (field 'format' must be {FORMAT!r})")
-    z3d = {**payload["z3d"], "fill": fill}
+    z3d = {**payload["z3d"], **options}
     try:
         config_from_dict(Z3DConfig, z3d, where=f"{where}:z3d")
     except ValueError as err:
@@ -688,6 +693,13 @@ class Z3DPipeline:
                 progress(stop, S_tgt)
         samples = torch.cat(depth_chunks, dim=1)  # [N, S_tgt, H, W]
         conf = torch.cat(conf_chunks, dim=1)  # [N, S_tgt, H, W]
+        src_depth_3dfm = src_pred.depth.float().cpu()  # [1, S_src, H, W]
+        reprojected = reprojected_depth(
+            src_depth_3dfm / median_3dfm, cameras["K_src"], cameras["cam_from_world_src"], cameras["K_tgt"],
+            cameras["cam_from_world_tgt"], translation_scale=1.0 / pose_scale,
+        )[0] * float(pose_scale[0])  # fmt: skip  # [S_tgt, H, W], the caller's units
+        if model.config.seen_tolerance is not None:
+            samples = keep_seen_depth(samples, reprojected, model.config.seen_tolerance)
         return Z3DPrediction(
             depth=samples.mean(dim=0),
             depth_std=samples.std(dim=0, correction=0) if num_samples > 1 else None,
@@ -695,13 +707,14 @@ class Z3DPipeline:
             depth_conf=conf.mean(dim=0),
             targets_K=K_out.float(),
             targets_cam_from_world=tgt_pose.float(),
-            source_depth=src_pred.depth[0].float().cpu() * scale,
+            source_depth=src_depth_3dfm[0] * scale,
             source_depth_conf=src_pred.conf[0].float().cpu(),
             source_cam_from_world=src_cams,
             source_K=src_K,
             scale=float(scale),
             scale_source=scale_source,
             image_size=(int(samples.shape[-2]), int(samples.shape[-1])),
+            reprojected_depth=reprojected,
         )
 
 

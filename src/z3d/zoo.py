@@ -166,7 +166,7 @@ def write_bundle(
         dtype: cast floating weights to this (None keeps them).
         info: extra provenance saved in ``bundle.json``.
         edit_config: ``(key, config) -> config`` applied to each model's ``config.json`` as it
-            is written (e.g. :func:`z3d.pipeline.set_z3d_fill`); an error leaves nothing behind.
+            is written (e.g. :func:`z3d.pipeline.set_z3d_options`); an error leaves nothing behind.
     """
     unknown = sorted(set(models) - set(MODEL_KEYS))
     if unknown:

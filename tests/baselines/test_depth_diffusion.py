@@ -348,3 +348,70 @@ def test_ray_conditioned_dd_trains_and_refuses_what_it_cannot_take(backbone: VGG
         DepthDiffusionConfig(
             dit=dd_dit_config(width=32, depth=1, num_heads=2, camera_conditioning="rays_warp")
         )
+
+
+def _render_model(backbone: VGGT) -> DepthDiffusionModel:
+    """DD handed the rendered view's 3DFM depth, predicting the clean patches as a correction of it."""
+    torch.manual_seed(2)
+    dit = dataclasses.replace(
+        dd_dit_config(width=32, depth=1, num_heads=2, camera_conditioning="rays_render"),
+        prediction="sample", warp_residual=True,
+    )  # fmt: skip
+    model = DepthDiffusionModel(DepthDiffusionConfig(dit=dit), backbone).eval()
+    gen = torch.Generator().manual_seed(5)
+    model.standardizer.calibrate([torch.randn(4, 1, 16, 196, generator=gen) * 0.3 + 0.1])
+    return model
+
+
+def test_rendered_view_dd_starts_as_the_3dfm_depth_of_the_rendering(backbone: VGGT) -> None:
+    """Untrained (zero-initialised correction), the rays_render DD returns the rendering's 3DFM depth.
+
+    One Euler step lands on the clean prediction exactly; more steps keep a trace of the noise
+    below ``DiTConfig.sample_sigma_min`` (the velocity's floor on σ), as Z3D's untrained start does.
+    """
+    model = _render_model(backbone)
+    src = torch.rand(1, 2, 3, IMG, IMG, generator=torch.Generator().manual_seed(4))
+    src_poses = _poses(1, 2)
+    src_poses[:, 0] = torch.eye(4)
+    tgt_poses, K_src, K_tgt = _poses(1, 3), _K(1, 2, 40.0), _K(1, 3, 40.0)
+    scale = torch.tensor([2.5])
+    pred = model.predict(
+        src, src_poses[:, 0], tgt_poses, scale=scale, num_steps=1, generator=torch.Generator().manual_seed(0),
+        cam_from_world_src=src_poses, K_src=K_src, K_tgt=K_tgt,
+    )  # fmt: skip
+    condition = model.encode_sources(src)
+    patches = model.render_targets(
+        src, condition.depth, K_src=K_src, cam_from_world_src=src_poses, K_tgt=K_tgt,
+        cam_from_world_tgt=tgt_poses, pose_scale=scale,
+    )  # fmt: skip
+    assert patches.shape == (1, 3, 16, 196)
+    expected = patches_to_depth(patches, scale, grid=condition.grid, patch_size=14)
+    torch.testing.assert_close(pred.depth, expected, rtol=1e-4, atol=1e-5)
+    # The rendering depends on the target camera: another pose renders (and returns) other depth.
+    other = model.render_targets(
+        src, condition.depth, K_src=K_src, cam_from_world_src=src_poses, K_tgt=K_tgt,
+        cam_from_world_tgt=_poses(1, 3) * 0 + torch.eye(4), pose_scale=scale,
+    )  # fmt: skip
+    assert (other - patches).abs().max() > 1e-3
+    with pytest.raises(ValueError, match="render_patches"):
+        model.camera_geometry(
+            cam_from_world_src=src_poses, K_src=K_src, cam_from_world_tgt=tgt_poses, K_tgt=K_tgt,
+            pose_scale=scale, grid=condition.grid, source_taps=condition.taps,
+        )  # fmt: skip
+
+
+def test_rendered_view_dd_features_carry_the_standardised_rendering(backbone: VGGT) -> None:
+    """The target features: rays, prior, the rendered patch standardised as x0, its coverage."""
+    model = _render_model(backbone)
+    src = torch.rand(1, 1, 3, IMG, IMG, generator=torch.Generator().manual_seed(6))
+    poses, K = torch.eye(4)[None, None], _K(1, 1, 40.0)
+    condition = model.encode_sources(src)
+    render = torch.randn(1, 1, 16, 196, generator=torch.Generator().manual_seed(7))
+    tgt_geo, _ = model.camera_geometry(
+        cam_from_world_src=poses, K_src=K, cam_from_world_tgt=poses, K_tgt=K, pose_scale=torch.ones(1),
+        grid=condition.grid, source_taps=condition.taps, render_patches=render,
+    )  # fmt: skip
+    dit = model.config.dit
+    assert tgt_geo.shape == (1, 1, 16, dit.target_geometry_dim)
+    torch.testing.assert_close(tgt_geo[..., dit.warped_token_slice], model.standardizer.normalize(render))
+    assert tgt_geo[..., -1].min() > 0.9  # the target is source 0: every patch is covered

@@ -200,3 +200,32 @@ def test_cli_commands(world: Path, backbone: VGGT, tmp_path: Path) -> None:
     res = runner.invoke(app, ["lvsm", *common, "--out", str(tmp_path / "lvsm"), *lvsm_tiny])
     assert res.exit_code == 0, res.output
     assert load_lvsm(tmp_path / "lvsm" / "model").config.width == 32
+
+
+def test_dd_task_caches_the_rendered_views(world: Path, backbone: VGGT, tmp_path: Path) -> None:
+    """A rays_render DD trains from the cache: the rendering's depth patches are computed once a sample."""
+    dit = replace(
+        dd_dit_config(width=32, depth=1, num_heads=2, camera_conditioning="rays_render"),
+        prediction="sample", warp_residual=True,
+    )  # fmt: skip
+    config = DDTrainConfig(
+        model=DepthDiffusionConfig(dit=dit),
+        data=BaselineDataConfig(root=str(world), num_sources=1, num_targets=1, sequence_key="1to1:high"),
+        train=_train_cfg(4, 1e-3, batch_size=2),
+        calibration_samples=2,
+    )
+    task = DDTask(config, backbone=backbone)
+    model = task.build_model()
+    batch = task.collate([(task.train_dataset()[i], i) for i in range(2)])
+    dd = model.dd
+    taps, x0, render = task.patches(dd, batch["sample"], torch.device("cpu"))
+    assert len(taps) == 1 and render is not None and render.shape == x0.shape
+    key = next(iter(task._cache))
+    assert len(task._cache[key]) == 3  # source tap, x0, rendering
+    again = task.patches(dd, batch["sample"], torch.device("cpu"))[2]
+    torch.testing.assert_close(again, render, rtol=0, atol=0)
+    loss, _ = task.loss(model, batch, seed=0)
+    assert torch.isfinite(loss)
+    result = train(task, config.train, out_dir=tmp_path, cpu=True)
+    loaded = load_depth_diffusion(result.model_dir, backbone=backbone)
+    assert loaded.config.dit.camera_conditioning == "rays_render" and loaded.config.dit.warp_residual

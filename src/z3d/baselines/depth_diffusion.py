@@ -25,6 +25,14 @@ What happens, in order:
    the caller wants the output in (the 3DFM's by default).
 
 Log-ratios are unit-free, so the same network serves metric and relative-depth data.
+
+With ``dit.camera_conditioning="rays_render"`` every target token is also handed the 3DFM's
+depth of the target view *rendered* from the sources (their pixels forward-warped by their
+3DFM depth, :func:`z3d.geometry.rays.render_source_views`, encoded after the sources as the
+targets are), as a log-ratio patch standardised as ``x0`` — the non-Z3D-specific part of
+Z3D's ``rays_render``: a depth map, never a 3DFM token. With ``prediction="sample"`` and
+``warp_residual`` the denoiser predicts the clean patches as a correction of it, so the
+untrained model returns the Render+3DFM depth.
 """
 
 from __future__ import annotations
@@ -46,7 +54,13 @@ from z3d.diffusion.sampling import Solver
 from z3d.diffusion.schedules import (
     FlowMatchingConfig,
 )
-from z3d.model import ray_conditioning, relative_pose12, source_depth_scale
+from z3d.model import (
+    ray_conditioning,
+    relative_pose12,
+    render_target_views,
+    source_depth_scale,
+    with_rendered_view,
+)
 from z3d.utils.config import config_from_dict, config_to_dict
 from z3d.utils.io import CONFIG_NAME, WEIGHTS_NAME, atomic_dir, read_json_object
 from z3d.utils.shapes import check_shapes
@@ -74,7 +88,7 @@ __all__ = [
 DDCondition = Literal["depth", "depth_conf"]
 _NUM_TAPS: dict[str, int] = {"depth": 1, "depth_conf": 2}
 # The camera conditionings DD can take: Z3D's, less the warped 3DFM token (Z3D-specific).
-DD_CAMERA_CONDITIONINGS: tuple[str, ...] = ("pose12", "rays", "rays_prior")
+DD_CAMERA_CONDITIONINGS: tuple[str, ...] = ("pose12", "rays", "rays_prior", "rays_render")
 
 
 # -- patches ---------------------------------------------------------------------------------
@@ -164,8 +178,9 @@ def dd_dit_config(
     """The DD denoiser: Z3D's DiT with ``patch_size²``-channel signal and taps.
 
     ``camera_conditioning``: ``"pose12"`` (the paper's DD: the 12-d pose through adaLN),
-    ``"rays"`` or ``"rays_prior"`` (:data:`DD_CAMERA_CONDITIONINGS`: Z3D's per-token rays, and
-    the reprojected source depth with its coverage, which need no 3DFM token).
+    ``"rays"``, ``"rays_prior"`` or ``"rays_render"`` (:data:`DD_CAMERA_CONDITIONINGS`: Z3D's
+    per-token rays, the reprojected source depth with its coverage, and the 3DFM's depth of the
+    rendered target view, which need no 3DFM token).
     """
     if condition not in _NUM_TAPS:
         raise ValueError(f"condition: unknown {condition!r}; known {sorted(_NUM_TAPS)}")
@@ -221,7 +236,7 @@ class DepthDiffusionConfig:
         if self.dit.camera_conditioning not in DD_CAMERA_CONDITIONINGS:
             raise ValueError(
                 f"DepthDiffusionConfig.dit.camera_conditioning: {self.dit.camera_conditioning!r} is not one "
-                f"of DD's {DD_CAMERA_CONDITIONINGS} ('rays_warp' and 'rays_render' hand over 3DFM tokens, which DD never sees)"
+                f"of DD's {DD_CAMERA_CONDITIONINGS} ('rays_warp' hands over a 3DFM token, which DD never sees)"
             )
 
 
@@ -331,6 +346,26 @@ class DepthDiffusionModel(FrozenEncoderFlowModel):
             depth[:, num_src:], median, self.config.patch_size, min_depth=self.config.min_depth
         )
 
+    @torch.no_grad()
+    def render_targets(
+        self, src_images: torch.Tensor, source_depth: torch.Tensor, **cameras: torch.Tensor
+    ) -> torch.Tensor:
+        """The 3DFM's depth of every target view rendered from the sources, as ``x0`` is made.
+
+        The sources' pixels are forward-warped into the targets by ``source_depth`` (rescaled
+        so that source 0's median is 1, translations divided by ``pose_scale``:
+        :func:`z3d.model.render_target_views`, whose keywords ``cameras`` are), and the
+        renderings are encoded after the sources in place of the target images
+        (:meth:`encode_targets`).
+
+        Shapes:
+            src_images [B, S_src, 3, H, W], source_depth [B, S_src, H, W] (any units), K_src
+            [B, S_src, 3, 3], cam_from_world_src [B, S_src, 4, 4], K_tgt [B, S_tgt, 3, 3],
+            cam_from_world_tgt [B, S_tgt, 4, 4], pose_scale [B] -> [B, S_tgt, P, p*p].
+        """
+        rendered = render_target_views(src_images, source_depth, **cameras)  # [B, S_tgt, 3, H, W]
+        return self.encode_targets(src_images, rendered.to(src_images.device, src_images.dtype))
+
     def camera_geometry(
         self,
         *,
@@ -341,27 +376,40 @@ class DepthDiffusionModel(FrozenEncoderFlowModel):
         pose_scale: torch.Tensor,
         grid: tuple[int, int],
         source_taps: Sequence[torch.Tensor],
+        render_patches: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """Per-token camera features of the targets and sources (``(None, None)`` for ``"pose12"``).
 
         As Z3D's (:func:`z3d.model.ray_conditioning`, computed on the CPU); the prior's source
         depth is read back from the first tap (``exp`` of the log-ratio: the depth over source
-        0's median). The features are returned on the taps' device.
+        0's median). ``"rays_render"`` adds ``render_patches`` (:meth:`render_targets`),
+        standardised as ``x0``, and their coverage (:func:`z3d.model.with_rendered_view`). The
+        features are returned on the taps' device.
 
         Shapes:
             cam_from_world_src [B, S_src, 4, 4], K_src [B, S_src, 3, 3], cam_from_world_tgt
             [B, S_tgt, 4, 4], K_tgt [B, S_tgt, 3, 3], pose_scale [B], source_taps L x
-            [B, S_src, P, p*p] -> [B, S_tgt, P, G_tgt], [B, S_src, P, 6].
+            [B, S_src, P, p*p], render_patches [B, S_tgt, P, p*p] -> [B, S_tgt, P, G_tgt],
+            [B, S_src, P, 6].
         """
         dit = self.config.dit
         if dit.camera_conditioning == "pose12":
             return None, None
         depth = torch.exp(unpatchify(source_taps[0].float(), grid, self.config.patch_size)[:, :, 0])
-        target, src_rays, _ = ray_conditioning(
+        target, src_rays, depth_tgt = ray_conditioning(
             dit, patch_size=self.config.patch_size, cam_from_world_src=cam_from_world_src.cpu(),
             K_src=K_src.cpu(), cam_from_world_tgt=cam_from_world_tgt.cpu(), K_tgt=K_tgt.cpu(),
             pose_scale=pose_scale.cpu(), grid=grid, source_depth=depth.cpu(),
         )  # fmt: skip
+        if dit.camera_conditioning == "rays_render":
+            if render_patches is None:
+                raise ValueError(
+                    "render_patches: camera_conditioning='rays_render' needs the rendered views' depth"
+                )
+            rendered = self.standardizer.normalize(render_patches.float().to(self.standardizer.mean.device))
+            target = with_rendered_view(
+                target, rendered.cpu(), depth_tgt, grid=grid, patch_size=self.config.patch_size
+            )  # fmt: skip
         device = source_taps[0].device
         return target.to(device), src_rays.to(device)
 
@@ -426,9 +474,16 @@ class DepthDiffusionModel(FrozenEncoderFlowModel):
         condition = self.encode_sources(src_images)
         scale = condition.median if scale is None else scale.float()
         pose12 = relative_pose12(cam_from_world_src0, cam_from_world_tgt, scale)
+        render_patches = None
+        if conditioning == "rays_render":
+            render_patches = self.render_targets(
+                src_images, condition.depth, K_src=K_src, cam_from_world_src=cam_from_world_src,
+                K_tgt=K_tgt, cam_from_world_tgt=cam_from_world_tgt, pose_scale=scale,
+            )  # fmt: skip
         tgt_geo, src_geo = self.camera_geometry(
             cam_from_world_src=cam_from_world_src, K_src=K_src, cam_from_world_tgt=cam_from_world_tgt,
             K_tgt=K_tgt, pose_scale=scale, grid=condition.grid, source_taps=condition.taps,
+            render_patches=render_patches,
         )  # fmt: skip  # (None, None) for pose12
         patches = self.sample(
             condition.taps, pose12, grid=condition.grid, num_steps=num_steps, generator=generator,

@@ -32,13 +32,13 @@ def pack_scenes(src_root: Path, dst_root: Path, *, split: str = "test") -> list[
     return written
 
 
-def _fill_setter(fill: str):
-    """``edit_config`` for :func:`z3d.zoo.write_bundle`: the Z3D models' decoding fill set."""
-    from z3d.pipeline import set_z3d_fill
+def _z3d_setter(options: dict):
+    """``edit_config`` for :func:`z3d.zoo.write_bundle`: the Z3D models' inference options set."""
+    from z3d.pipeline import set_z3d_options
 
     def edit(key: str, payload: dict) -> dict:
         return (
-            set_z3d_fill(payload, fill, where=f"--z3d-{key.removeprefix('z3d_')}")
+            set_z3d_options(payload, where=f"--z3d-{key.removeprefix('z3d_')}", **options)
             if key.startswith("z3d_")
             else payload
         )
@@ -60,6 +60,12 @@ def bundle(
     z3d_fill: str | None = typer.Option(
         None, "--z3d-fill", help="the Z3D models' decoding fill: replicate | zeros | source_mean | rendered"
     ),
+    z3d_seen_tolerance: float | None = typer.Option(
+        None,
+        "--z3d-seen-tolerance",
+        help="the Z3D models take the reprojected source depth where they agree with it within this "
+        "relative tolerance (Z3DConfig.seen_tolerance)",
+    ),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace a non-empty --out"),
 ) -> None:
     """Write a model bundle (see z3d.zoo): one backbone, the models, optionally demo scenes."""
@@ -68,6 +74,8 @@ def bundle(
     from z3d.utils.io import check_output_dir
     from z3d.zoo import write_bundle
 
+    options = {"fill": z3d_fill, "seen_tolerance": z3d_seen_tolerance}
+    options = {k: v for k, v in options.items() if v is not None}
     models = {
         k: v
         for k, v in {
@@ -79,7 +87,7 @@ def bundle(
         check_output_dir(out, overwrite=overwrite)
         result = write_bundle(
             out, backbone=backbone, models=models, dtype=torch.float16 if fp16 else None,
-            edit_config=None if z3d_fill is None else _fill_setter(z3d_fill),
+            edit_config=_z3d_setter(options) if options else None,
         )  # fmt: skip
         if scenes is not None:
             pack_scenes(scenes, result.root / "scenes")

@@ -215,7 +215,7 @@ class DDTask(FrozenBackboneTask):
         sample: Z3DSample = batch["sample"]
         src, tgt = sample.sources, sample.targets
         device = dd.standardizer.mean.device
-        taps, x0 = self.patches(dd, sample, device)
+        taps, x0, render = self.patches(dd, sample, device)
         scale = source_depth_scale(src.depth, src.valid).to(device)  # GT scale in training (DECISIONS §5)
         pose12 = relative_pose12(src.cam_from_world[:, 0].to(device), tgt.cam_from_world.to(device), scale)
         generators = [sample_generator(seed, p) for p in batch["positions"]]
@@ -223,7 +223,7 @@ class DDTask(FrozenBackboneTask):
         grid = (src.images.shape[-2] // p, src.images.shape[-1] // p)
         tgt_geo, src_geo = dd.camera_geometry(
             cam_from_world_src=src.cam_from_world, K_src=src.K, cam_from_world_tgt=tgt.cam_from_world,
-            K_tgt=tgt.K, pose_scale=scale, grid=grid, source_taps=taps,
+            K_tgt=tgt.K, pose_scale=scale, grid=grid, source_taps=taps, render_patches=render,
         )  # fmt: skip  # (None, None) for pose12
         loss = model(
             taps, x0, pose12, grid=grid, generators=generators, target_geometry=tgt_geo, source_geometry=src_geo
@@ -246,30 +246,42 @@ class DDTask(FrozenBackboneTask):
     def _compute(
         self, dd: DepthDiffusionModel, sample: Z3DSample, device: torch.device
     ) -> tuple[torch.Tensor, ...]:
-        """``(*source taps, x0)`` of a batch, straight from the 3DFM."""
+        """``(*source taps, x0)`` of a batch, straight from the 3DFM (``"rays_render"``: then the
+        rendered views' depth patches, :meth:`DepthDiffusionModel.render_targets`)."""
         if next(dd.backbone.parameters()).device != device:
             dd.backbone.to(device)
-        src_images = sample.sources.images.to(device)
+        src, tgt = sample.sources, sample.targets
+        src_images = src.images.to(device)
         condition = dd.encode_sources(src_images)
-        x0 = dd.encode_targets(src_images, sample.targets.images.to(device))
-        return (*(t.float() for t in condition.taps), x0.float())
+        x0 = dd.encode_targets(src_images, tgt.images.to(device))
+        parts = (*(t.float() for t in condition.taps), x0.float())
+        if dd.config.dit.camera_conditioning == "rays_render":
+            render = dd.render_targets(
+                src_images, condition.depth, K_src=src.K, cam_from_world_src=src.cam_from_world, K_tgt=tgt.K,
+                cam_from_world_tgt=tgt.cam_from_world, pose_scale=source_depth_scale(src.depth, src.valid),
+            )  # fmt: skip  # the rendering's poses scaled as in training (GT scale)
+            parts = (*parts, render.float())
+        return parts
 
     def patches(
         self, dd: DepthDiffusionModel, sample: Z3DSample, device: torch.device
-    ) -> tuple[list[torch.Tensor], torch.Tensor]:
-        """Source taps ``L x [B, S_src, P, p²]`` and clean target patches ``[B, S_tgt, P, p²]`` of a batch."""
+    ) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor | None]:
+        """Source taps ``L x [B, S_src, P, p²]``, clean target patches ``[B, S_tgt, P, p²]`` and the
+        rendered views' depth patches ``[B, S_tgt, P, p²]`` (``"rays_render"``, else None) of a batch."""
         if not self.config.cache_backbone_outputs:
-            *taps, x0 = self._compute(dd, sample, device)
-            return taps, x0
-        keys = [_sample_key(m) for m in sample.meta]
-        missing = [i for i, k in enumerate(keys) if k not in self._cache]
-        if missing:
-            outputs = self._compute(dd, _select(sample, missing), device)
-            for j, i in enumerate(missing):
-                self._cache[keys[i]] = tuple(t[j].cpu() for t in outputs)
-        num_parts = len(self._cache[keys[0]])
-        parts = [torch.stack([self._cache[k][n] for k in keys]).to(device) for n in range(num_parts)]
-        return parts[:-1], parts[-1]
+            parts = list(self._compute(dd, sample, device))
+        else:
+            keys = [_sample_key(m) for m in sample.meta]
+            missing = [i for i, k in enumerate(keys) if k not in self._cache]
+            if missing:
+                outputs = self._compute(dd, _select(sample, missing), device)
+                for j, i in enumerate(missing):
+                    self._cache[keys[i]] = tuple(t[j].cpu() for t in outputs)
+            num_parts = len(self._cache[keys[0]])
+            parts = [torch.stack([self._cache[k][n] for k in keys]).to(device) for n in range(num_parts)]
+        num_taps = dd.config.dit.num_taps
+        render = parts[num_taps + 1] if len(parts) > num_taps + 1 else None
+        return parts[:num_taps], parts[num_taps], render
 
     @torch.no_grad()
     def calibrate(self, dd: DepthDiffusionModel) -> None:
