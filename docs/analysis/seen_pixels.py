@@ -31,8 +31,7 @@ def _abs_rel(depth: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> float
 
 def _aligned(depth: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor, config: EvalConfig) -> torch.Tensor:
     """``depth`` after the metrics' scale-and-shift alignment fitted on ``mask``."""
-    a = align_with_config(depth[None], gt[None], mask[None], config=config.alignment)
-    return (depth.double() * a.scale[0] + a.shift[0]).float()
+    return align_with_config(depth[None], gt[None], mask[None], config=config.alignment).depth[0].float()
 
 
 def main() -> None:

@@ -189,7 +189,6 @@ def ray_conditioning(
     return target, src_rays, depth_tgt
 
 
-@torch.no_grad()
 def with_rendered_view(
     target: torch.Tensor,
     rendered: torch.Tensor,
@@ -214,6 +213,7 @@ def with_rendered_view(
     return torch.cat([target, rendered.to(target.dtype), coverage.to(target.dtype)], dim=-1)
 
 
+@torch.no_grad()
 def encode_source_tokens(
     backbone: TokenBackbone, src_images: torch.Tensor
 ) -> tuple[list[torch.Tensor], tuple[int, int]]:
@@ -390,7 +390,7 @@ class Z3DModel(FrozenEncoderFlowModel):
                 grid=grid, patch_size=patch, translation_scale=1.0 / pose_scale.double(),
             )  # fmt: skip  # [B, S_tgt, P]
             tokens = source_taps[self.backbone.target_tap]  # [B, S_src, P, C]
-            flat = self._standardized_on_cpu(tokens).flatten(1, 2)  # [B, S_src*P, C]
+            flat = self.standardized_on_cpu(tokens).flatten(1, 2)  # [B, S_src*P, C]
             B, S_tgt, P = index.shape
             warped = torch.gather(flat, 1, index.reshape(B, S_tgt * P, 1).expand(-1, -1, flat.shape[-1]))
             warped = warped.reshape(B, S_tgt, P, -1) * valid[..., None]  # [B, S_tgt, P, C]
@@ -406,13 +406,9 @@ class Z3DModel(FrozenEncoderFlowModel):
                     K_tgt=K_tgt, cam_from_world_tgt=cam_from_world_tgt, pose_scale=pose_scale,
                 )  # fmt: skip  # [B, S_tgt, P, C]
             target = with_rendered_view(
-                target, self._standardized_on_cpu(render_tokens), depth_tgt, grid=grid, patch_size=patch
+                target, self.standardized_on_cpu(render_tokens), depth_tgt, grid=grid, patch_size=patch
             )  # fmt: skip
         return target, src_rays
-
-    def _standardized_on_cpu(self, tokens: torch.Tensor) -> torch.Tensor:
-        """Raw tokens standardised as the targets are (on the statistics' device), back on the CPU."""
-        return self.standardizer.normalize(tokens.float().to(self.standardizer.mean.device)).cpu()
 
     @torch.no_grad()
     def decode(

@@ -406,9 +406,9 @@ class DepthDiffusionModel(FrozenEncoderFlowModel):
                 raise ValueError(
                     "render_patches: camera_conditioning='rays_render' needs the rendered views' depth"
                 )
-            rendered = self.standardizer.normalize(render_patches.float().to(self.standardizer.mean.device))
             target = with_rendered_view(
-                target, rendered.cpu(), depth_tgt, grid=grid, patch_size=self.config.patch_size
+                target, self.standardized_on_cpu(render_patches), depth_tgt, grid=grid,
+                patch_size=self.config.patch_size,
             )  # fmt: skip
         device = source_taps[0].device
         return target.to(device), src_rays.to(device)

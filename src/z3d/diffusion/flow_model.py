@@ -48,6 +48,14 @@ class FrozenEncoderFlowModel(nn.Module):
         self.backbone.eval()  # frozen: never in training mode
         return self
 
+    def standardized_on_cpu(self, tokens: torch.Tensor) -> torch.Tensor:
+        """Raw tokens standardised as the targets are (on the statistics' device), back on the CPU.
+
+        For tokens handed to the denoiser as conditioning (a warped or rendered view's), whose
+        per-token features are built on the CPU.
+        """
+        return self.standardizer.normalize(tokens.float().to(self.standardizer.mean.device)).cpu()
+
     def flow_loss(
         self,
         sources: Sequence[torch.Tensor],
