@@ -23,7 +23,8 @@
 # convolution: dd_conv_s1, dd_conv_s2; and the rendered view's depth: dd_render_s1, dd_render_s2 (at Z3D's
 # recipe: dd_render400_s1, dd_render400_s2; untrained: dd_render_init); the rendered
 # view (the shipped Z3D): features_1to1_render, z3d_render_s1, features_2to4_1600_render, z3d_render_s2;
-# its untrained start: z3d_render_init.
+# its untrained start: z3d_render_init; five times as long: z3d_render2000_s1,
+# z3d_render2000_s2; with 8 DiT blocks: z3d_render_depth8_s1 (THREADS=2 where it runs alone).
 # BF16=1 encodes the caches under bf16 autocast (only where the CPU has AMX; fp32 elsewhere).
 # Re-runnable: a finished run (OUT/model/config.json) is skipped, a begun one (a non-empty OUT)
 # resumes from its last checkpoint (from step 0 when it has none: `z3d train` refuses a non-empty
@@ -365,6 +366,27 @@ step_z3d_render_s2() {
   train "$R/render_s2" z3d train z3d --config toy --stage 2 --backbone "$BB" --data "$D" \
     --features "$C/toy_2to4_train_1600_render" --init "$R/render_s1/model" --out "$R/render_s2" --threads 1 \
     --set train.seed=0 --set train.steps=600 --set train.ckpt_every=100 "${RENDER[@]}"
+}
+
+# The same stage 1 five times as long (2000 steps; every 250th step's checkpoint kept, for the
+# learning curve of docs/models.md), the one change against z3d_render_s1.
+step_z3d_render2000_s1() {
+  train "$R/render2000_s1" z3d train z3d --config toy --stage 1 --backbone "$BB" --data "$D" \
+    --features "$C/toy_1to1_train_render" --out "$R/render2000_s1" --threads 1 \
+    --set train.seed=0 --set train.steps=2000 --set train.val_every=0 --set train.ckpt_every=250 \
+    --set train.keep_checkpoints=8 --set train.ema_decay=0.99 "${RENDER[@]}"
+}
+# The shipped stage 1 with 8 DiT blocks instead of 4 (the capacity arm of the same section).
+step_z3d_render_depth8_s1() {
+  train "$R/render_depth8_s1" z3d train z3d --config toy --stage 1 --backbone "$BB" --data "$D" \
+    --features "$C/toy_1to1_train_render" --out "$R/render_depth8_s1" --threads "${THREADS:-1}" \
+    --set train.seed=0 --set train.steps=400 --set train.val_every=0 --set train.ckpt_every=100 \
+    --set train.ema_decay=0.99 --set model.dit.depth=8 "${RENDER[@]}"
+}
+step_z3d_render2000_s2() {
+  train "$R/render2000_s2" z3d train z3d --config toy --stage 2 --backbone "$BB" --data "$D" \
+    --features "$C/toy_2to4_train_1600_render" --init "$R/render2000_s1/model" --out "$R/render2000_s2" \
+    --threads 1 --set train.seed=0 --set train.steps=600 --set train.ckpt_every=100 "${RENDER[@]}"
 }
 
 # LVSM does not use the 3DFM (it renders RGB; the 3DFM reads its output at evaluation).

@@ -53,7 +53,13 @@ def test_report_measures_everything(eval_world, conditioning):
     idn = report["identity"]
     assert idn["samples"] == 2 and idn["z3d_abs_rel"] > 0 and idn["oracle_abs_rel"] > 0
     assert idn["ratio"] == pytest.approx(idn["z3d_abs_rel"] / idn["oracle_abs_rel"])
-    assert report["fit"]["train_samples"] == report["fit"]["held_out_samples"] == 2
+    fit = report["fit"]
+    assert fit["train_samples"] == fit["held_out_samples"] == 2
+    for split in ("train", "held_out"):
+        assert fit[f"{split}_oracle_abs_rel"] > 0 and fit[f"{split}_reprojection_abs_rel"] > 0
+        assert fit[f"{split}_oracle_ratio"] == pytest.approx(
+            fit[f"{split}_abs_rel"] / fit[f"{split}_oracle_abs_rel"]
+        )
     assert [r["steps"] for r in report["steps"]] == [1, 2]
     assert all(r["abs_rel"] > 0 for r in report["steps"])
     bands = report["sigma_bands"]
@@ -62,6 +68,7 @@ def test_report_measures_everything(eval_world, conditioning):
     assert rho is None or -1.0 <= rho <= 1.0
     table = diagnostics_markdown(report)
     assert "identity probe" in table and "| 2 |" in table and "[0.8, 1.0)" in table
+    assert "Z3D / oracle: train / held-out" in table
 
 
 def test_config_errors():

@@ -392,6 +392,56 @@ def test_train_command_wiring(toy, tmp_path):
     assert bad.exit_code != 0 and "train.nope" in bad.output
 
 
+def test_checkpoint_export_equals_the_run_ending_there(toy, tmp_path):
+    """`z3d train z3d-export` writes the pipeline a run writes at that step, and names bad input."""
+    from z3d.cli.train_z3d import z3d_command, z3d_export_command
+    from z3d.pipeline import Z3DPipeline
+
+    app = _cli(("z3d", z3d_command), ("z3d-export", z3d_export_command))
+    base = ["z3d", "--config", "toy", "--data", str(toy["data"]), "--backbone", str(toy["backbone"])]
+    base += ["--features", str(toy["cache"]), "--cpu", "--set", "train.batch_size=2"]
+    base += ["--set", "train.mixed_precision=no", "--set", "data.resolution=null"]
+    base += ["--set", "calibration_samples=4", "--set", "model.dit.depth=1", "--set", "train.ema_decay=0.5"]
+    base += ["--set", "train.optim.lr=0.002", "--set", "train.optim.warmup_frac=0.0"]
+    base += ["--set", "train.optim.constant_until_frac=1.0", "--set", "train.val_every=0"]
+    # The same run stopped after 2 steps (its own export) vs the 4-step run's step-2 checkpoint.
+    short = CliRunner().invoke(app, [*base, "--out", str(tmp_path / "short"), "--set", "train.steps=2"])
+    assert short.exit_code == 0, short.output
+    run = tmp_path / "run"
+    full = CliRunner().invoke(
+        app, [*base, "--out", str(run), "--set", "train.steps=4", "--set", "train.ckpt_every=2"]
+    )  # fmt: skip
+    assert full.exit_code == 0, full.output
+    result = CliRunner().invoke(
+        app, ["z3d-export", "--run", str(run), "--step", "2", "--out", str(tmp_path / "e2")]
+    )
+    assert result.exit_code == 0, result.output
+    exported = Z3DPipeline.from_pretrained(tmp_path / "e2").model
+    expected = Z3DPipeline.from_pretrained(tmp_path / "short" / "model").model
+    final = Z3DPipeline.from_pretrained(run / "model").model
+    for key, value in expected.denoiser.state_dict().items():
+        torch.testing.assert_close(exported.denoiser.state_dict()[key], value, msg=key)
+    torch.testing.assert_close(exported.standardizer.mean, expected.standardizer.mean)
+    moved = final.denoiser.state_dict()
+    assert any(not torch.equal(moved[k], v) for k, v in exported.denoiser.state_dict().items())  # steps 3-4
+    again = CliRunner().invoke(
+        app, ["z3d-export", "--run", str(run), "--step", "2", "--out", str(tmp_path / "e2")]
+    )
+    assert again.exit_code == 2 and "--overwrite" in again.output  # nothing overwritten unasked
+    missing = CliRunner().invoke(
+        app, ["z3d-export", "--run", str(run), "--step", "3", "--out", str(tmp_path / "x")]
+    )
+    assert (
+        missing.exit_code == 2
+        and "no checkpoint at step 3" in missing.output
+        and not (tmp_path / "x").exists()
+    )
+    no_run = CliRunner().invoke(
+        app, ["z3d-export", "--run", str(tmp_path / "nope"), "--out", str(tmp_path / "y")]
+    )
+    assert no_run.exit_code == 2 and "run_config.json" in no_run.output
+
+
 # -- the decoded-depth loss and several caches --------------------------------------------------
 def test_decoded_depth_loss_is_zero_at_the_true_tokens_and_reaches_the_denoiser(toy):
     from z3d.train.z3d_task import decoded_log_depth_residual

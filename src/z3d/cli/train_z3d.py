@@ -1,4 +1,5 @@
-"""``z3d train z3d`` and ``z3d features``: Z3D training and its feature cache.
+"""``z3d train z3d``, ``z3d train z3d-export`` and ``z3d features``: Z3D training, a
+checkpoint's export and the training's feature cache.
 
 The run's configuration is one :class:`~z3d.train.z3d_task.Z3DTrainConfig`, built in
 this order (later wins):
@@ -185,6 +186,34 @@ def z3d_command(
     if result.history:
         typer.echo(f"final loss {result.history[-1][1]:.4f} after {result.history[-1][0]} steps")
     typer.echo(f"model: {result.model_dir}")
+
+
+def z3d_export_command(
+    run: Path = typer.Option(..., "--run", help="a `z3d train z3d` run directory"),
+    out: Path = typer.Option(
+        ..., "--out", help="pipeline directory to write (config.json + model.safetensors)"
+    ),
+    step: int | None = typer.Option(None, "--step", min=1, help="checkpoint step (default: the latest)"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace a non-empty --out"),
+) -> None:
+    """Export the EMA weights of a Z3D run's checkpoint as a pipeline, as the run would at that step."""
+    from z3d.train.loop import checkpoint_dir, export_checkpoint
+    from z3d.train.z3d_task import RUN_CONFIG_NAME, Z3DTask, Z3DTrainConfig, resolve_train_config
+    from z3d.utils.config import load_config
+    from z3d.utils.io import check_output_dir
+
+    try:
+        check_output_dir(out, overwrite=overwrite)
+        if not (run / RUN_CONFIG_NAME).is_file():
+            raise FileNotFoundError(f"{run / RUN_CONFIG_NAME}: no such file (not a `z3d train z3d` run)")
+        config = load_config(Z3DTrainConfig, run / RUN_CONFIG_NAME)
+        ckpt = checkpoint_dir(run, step)
+        task = Z3DTask(config, calibrate=False, device="cpu")  # the checkpoint holds the statistics
+        export_checkpoint(task, resolve_train_config(config, num_processes=1), ckpt, out)
+    except (ValueError, FileNotFoundError) as err:
+        typer.echo(f"z3d train z3d-export: {err}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(f"exported the EMA weights of {ckpt} to {out}")
 
 
 def _parse_resolution(text: str | None) -> tuple[int, int] | None:

@@ -5,7 +5,10 @@ Five measurements on mined samples of a dataset (``z3d analyze z3d``):
 * **identity probe** — every target is replaced by source 0 itself (same pose, same K):
   the denoiser only has to copy what the 3DFM already knows. Z3D's AbsRel is compared with
   the 3DFM oracle's (the 3DFM's own depth of source 0, decoded from its tokens).
-* **fit** — AbsRel on training rooms against held-out rooms (under- vs over-fitting).
+* **fit** — AbsRel on training rooms against held-out rooms (under- vs over-fitting), beside
+  the 3DFM oracle's and reprojection's on the same samples: the two splits' samples differ in
+  difficulty, so the split-to-split change of Z3D / oracle (and Z3D − reprojection) is what
+  separates over-fitting from harder samples, not Z3D's own AbsRel.
 * **σ bands** — the flow-matching velocity MSE at fixed noise levels σ (band midpoints):
   where along the noise scale the model has learned something.
 * **steps** — AbsRel and depth-gradient W1 against the number of Euler steps; a model that
@@ -27,6 +30,7 @@ import numpy as np
 import torch
 
 from z3d.data.sample import Z3DSample
+from z3d.eval.methods import OracleMethod, ReprojectionMethod
 from z3d.eval.metrics.names import ABS_REL, GRAD_WASSERSTEIN
 from z3d.eval.runner import EvalConfig, iter_samples, sample_seed, score_prediction
 from z3d.model import encode_source_tokens, encode_target_tokens, relative_pose12, source_depth_scale
@@ -164,19 +168,33 @@ def identity_probe(pipeline: Z3DPipeline, samples, config: DiagnosticsConfig) ->
 
 
 def fit(pipeline: Z3DPipeline, train_samples, test_samples, config: DiagnosticsConfig) -> dict[str, Any]:
-    """AbsRel on training rooms and on held-out rooms."""
-    out = {}
+    """AbsRel on training rooms and on held-out rooms, with the 3DFM oracle's and reprojection's.
+
+    ``{split}_abs_rel`` is Z3D's mean AbsRel on a split, ``{split}_oracle_abs_rel`` and
+    ``{split}_reprojection_abs_rel`` the references' on the same samples (the pipeline's frozen
+    3DFM, scored as ``z3d eval`` scores them), ``{split}_oracle_ratio`` Z3D's / the oracle's.
+    """
+    references = {
+        "oracle": OracleMethod(pipeline.model.backbone),
+        "reprojection": ReprojectionMethod(pipeline.model.backbone),
+    }
+    out: dict[str, Any] = {}
     for name, samples in (("train", train_samples), ("held_out", test_samples)):
-        rows = [
-            _score(
-                _predict(pipeline, s, seed=sample_seed(config.seed, sid), num_steps=config.num_steps).depth,
-                s,
-                config,
+        rows: dict[str, list[dict[str, float]]] = {"z3d": [], "oracle": [], "reprojection": []}
+        for sid, s in samples:
+            seed = sample_seed(config.seed, sid)
+            rows["z3d"].append(
+                _score(_predict(pipeline, s, seed=seed, num_steps=config.num_steps).depth, s, config)
             )
-            for sid, s in samples
-        ]
-        out[f"{name}_abs_rel"] = _mean(rows, ABS_REL)
-        out[f"{name}_samples"] = len(rows)
+            scale = float(source_depth_scale(s.sources.depth[None], s.sources.valid[None])[0])
+            for ref, method in references.items():
+                rows[ref].append(_score(method.predict(s, scale=scale, seed=seed).depth, s, config))
+        z3d, oracle = _mean(rows["z3d"], ABS_REL), _mean(rows["oracle"], ABS_REL)
+        out[f"{name}_abs_rel"] = z3d
+        out[f"{name}_oracle_abs_rel"] = oracle
+        out[f"{name}_reprojection_abs_rel"] = _mean(rows["reprojection"], ABS_REL)
+        out[f"{name}_oracle_ratio"] = None if not z3d or not oracle else z3d / oracle
+        out[f"{name}_samples"] = len(rows["z3d"])
     return out
 
 
@@ -309,6 +327,12 @@ def diagnostics_markdown(report: dict[str, Any]) -> str:
         f"| identity probe: Z3D AbsRel / 3DFM oracle AbsRel | {f(idn['z3d_abs_rel'])} / {f(idn['oracle_abs_rel'])} "
         f"(ratio {f(idn['ratio'])}) |",
         f"| AbsRel on train rooms / held-out rooms | {f(fit_['train_abs_rel'])} / {f(fit_['held_out_abs_rel'])} |",
+        f"| the same samples, 3DFM oracle: train / held-out | {f(fit_['train_oracle_abs_rel'])} / "
+        f"{f(fit_['held_out_oracle_abs_rel'])} |",
+        f"| the same samples, reprojection: train / held-out | {f(fit_['train_reprojection_abs_rel'])} / "
+        f"{f(fit_['held_out_reprojection_abs_rel'])} |",
+        f"| Z3D / oracle: train / held-out (over-fitting: the held-out ratio above the train one) | "
+        f"{f(fit_['train_oracle_ratio'])} / {f(fit_['held_out_oracle_ratio'])} |",
         f"| Spearman(per-pixel std of {report['config']['uncertainty_samples']} samples, abs error) "
         f"| {f(unc['spearman_std_error'])} |",
         "",
