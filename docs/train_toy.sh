@@ -24,7 +24,8 @@
 # recipe: dd_render400_s1, dd_render400_s2; untrained: dd_render_init); the rendered
 # view (the shipped Z3D): features_1to1_render, z3d_render_s1, features_2to4_1600_render, z3d_render_s2;
 # its untrained start: z3d_render_init; five times as long: z3d_render2000_s1,
-# z3d_render2000_s2; with 8 DiT blocks: z3d_render_depth8_s1 (THREADS=2 where it runs alone).
+# z3d_render2000_s2; with 8 DiT blocks: z3d_render_depth8_s1; with the clean-token
+# MSE: z3d_render_x0_s1 (THREADS=2 where either runs alone).
 # BF16=1 encodes the caches under bf16 autocast (only where the CPU has AMX; fp32 elsewhere).
 # Re-runnable: a finished run (OUT/model/config.json) is skipped, a begun one (a non-empty OUT)
 # resumes from its last checkpoint (from step 0 when it has none: `z3d train` refuses a non-empty
@@ -382,6 +383,13 @@ step_z3d_render_depth8_s1() {
     --features "$C/toy_1to1_train_render" --out "$R/render_depth8_s1" --threads "${THREADS:-1}" \
     --set train.seed=0 --set train.steps=400 --set train.val_every=0 --set train.ckpt_every=100 \
     --set train.ema_decay=0.99 --set model.dit.depth=8 "${RENDER[@]}"
+}
+# The shipped stage 1 with the clean-token MSE instead of the velocity MSE (every sigma alike).
+step_z3d_render_x0_s1() {
+  train "$R/render_x0_s1" z3d train z3d --config toy --stage 1 --backbone "$BB" --data "$D" \
+    --features "$C/toy_1to1_train_render" --out "$R/render_x0_s1" --threads "${THREADS:-1}" \
+    --set train.seed=0 --set train.steps=400 --set train.val_every=0 --set train.ckpt_every=100 \
+    --set train.ema_decay=0.99 --set flow_loss_weighting=x0 "${RENDER[@]}"
 }
 step_z3d_render2000_s2() {
   train "$R/render2000_s2" z3d train z3d --config toy --stage 2 --backbone "$BB" --data "$D" \

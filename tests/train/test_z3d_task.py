@@ -476,6 +476,32 @@ def test_decoded_depth_terms_add_to_the_loss(toy, tmp_path, weight):
         replace(config, **{weight: -1.0})
 
 
+def test_x0_weighting_is_the_velocity_mse_times_sigma_squared(toy):
+    """`flow_loss_weighting="x0"`: the clean-token MSE, σ² times the velocity MSE of the same draw."""
+    from z3d.diffusion.schedules import sample_training_sigmas
+
+    task = Z3DTask(_config(toy), device="cpu")
+    module = task.build_model()
+    batch = task.collate([(task.train_dataset()[0], 0)])
+
+    def generators() -> list[torch.Generator]:
+        return [torch.Generator().manual_seed(11)]
+
+    velocity = module(batch, generators())
+    module.flow_loss_weighting = "x0"
+    x0 = module(batch, generators())
+    S, P, C = batch.target_tokens.shape[1:]
+    flow = module.z3d.config.flow
+    sigma = sample_training_sigmas(
+        1, shift=flow.resolve_shift(num_views=S, num_tokens=P, dim=C), config=flow, generator=generators()[0]
+    )  # fmt: skip  # the draw the loss made first
+    torch.testing.assert_close(x0, velocity * float(sigma[0]) ** 2, rtol=1e-4, atol=1e-7)
+    configured = Z3DTask(replace(_config(toy), flow_loss_weighting="x0"), device="cpu").build_model()
+    assert configured.flow_loss_weighting == "x0"  # the run config reaches the module
+    with pytest.raises(ValueError, match="flow_loss_weighting"):
+        replace(_config(toy), flow_loss_weighting="snr")
+
+
 def test_extra_feature_caches_are_appended_in_order(toy, tmp_path):
     from z3d.train.features import FeatureCaches
 

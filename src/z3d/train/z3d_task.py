@@ -49,6 +49,7 @@ from z3d.utils.config import config_to_dict
 from z3d.utils.io import resolve_model_dir
 
 log = logging.getLogger(__name__)
+FLOW_LOSS_WEIGHTINGS = ("velocity", "x0")
 RUN_CONFIG_NAME = "run_config.json"  # the run directory's resolved config (as every `z3d train` family)
 
 
@@ -108,6 +109,10 @@ class Z3DTrainConfig:
         depth_grad_loss_weight: weight of the gradient-matching term of the same decoded
             log-depth residual (:func:`z3d.losses.multiscale_gradient_l1`, scales 1, 2, 4):
             missing or blurred edges cost there what a global offset does not (0: off).
+        flow_loss_weighting: ``"velocity"`` (the paper's: the velocity MSE, which weighs the
+            clean-token error by 1/σ²) or ``"x0"`` (the MSE of the clean tokens the prediction
+            implies, every σ alike; the high-noise end, where the sampler decides the structure,
+            weighs as much as the last denoising steps).
     """
 
     stage: Literal[1, 2] = 1
@@ -121,8 +126,14 @@ class Z3DTrainConfig:
     recalibrate_on_init: bool = False
     depth_loss_weight: float = 0.0
     depth_grad_loss_weight: float = 0.0
+    flow_loss_weighting: Literal["velocity", "x0"] = "velocity"
 
     def __post_init__(self) -> None:
+        if self.flow_loss_weighting not in FLOW_LOSS_WEIGHTINGS:
+            raise ValueError(
+                f"Z3DTrainConfig.flow_loss_weighting: expected one of {FLOW_LOSS_WEIGHTINGS}, "
+                f"got {self.flow_loss_weighting!r}"
+            )
         for name in ("depth_loss_weight", "depth_grad_loss_weight"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"Z3DTrainConfig.{name}: must be >= 0, got {getattr(self, name)!r}")
@@ -287,9 +298,19 @@ class Z3DTrainModule(nn.Module):
     """
 
     def __init__(
-        self, model: Z3DModel, *, depth_loss_weight: float = 0.0, depth_grad_loss_weight: float = 0.0
+        self,
+        model: Z3DModel,
+        *,
+        depth_loss_weight: float = 0.0,
+        depth_grad_loss_weight: float = 0.0,
+        flow_loss_weighting: str = "velocity",
     ) -> None:
         super().__init__()
+        if flow_loss_weighting not in FLOW_LOSS_WEIGHTINGS:
+            raise ValueError(
+                f"flow_loss_weighting: expected one of {FLOW_LOSS_WEIGHTINGS}, got {flow_loss_weighting!r}"
+            )
+        self.flow_loss_weighting = flow_loss_weighting
         self.denoiser = model.denoiser
         self.standardizer = model.standardizer
         self._outside = Outside(model)
@@ -301,7 +322,7 @@ class Z3DTrainModule(nn.Module):
         return self._outside.module
 
     def forward(self, batch: Z3DBatch, generators: list[torch.Generator]) -> torch.Tensor:
-        """Velocity MSE of one batch (one generator per sample)."""
+        """The flow loss of one batch (one generator per sample), plus the decoded-depth terms."""
         z3d, device = self.z3d, self.standardizer.mean.device
         if batch.source_taps is None:
             backbone = z3d.backbone
@@ -320,14 +341,20 @@ class Z3DTrainModule(nn.Module):
         )  # [B, S_tgt, 12]
         tgt_geo, src_geo = self._camera_geometry(batch, taps, grid)
         with_depth = self.depth_loss_weight > 0 or self.depth_grad_loss_weight > 0
+        x0_weighted = self.flow_loss_weighting == "x0"
         out = z3d.flow_loss(
             list(taps), tokens, pose12, grid=grid, generators=generators,
             target_geometry=None if tgt_geo is None else tgt_geo.to(device),
-            source_geometry=None if src_geo is None else src_geo.to(device), return_x0=with_depth,
+            source_geometry=None if src_geo is None else src_geo.to(device),
+            return_x0=with_depth or x0_weighted,
         )  # fmt: skip
-        if not with_depth:
+        if not (with_depth or x0_weighted):
             return out
         flow_mse, x0_hat, _ = out
+        if x0_weighted:  # [B, S_tgt, P, C] standardised, every σ alike
+            flow_mse = torch.mean((x0_hat - z3d.standardizer.normalize(tokens.float())) ** 2)
+        if not with_depth:
+            return flow_mse
         residual = decoded_log_depth_residual(
             z3d, x0_hat, tokens, grid=grid, sources=taps
         )  # [B, S_tgt, H, W]
@@ -424,7 +451,10 @@ class Z3DTask(FrozenBackboneTask):
         if self._calibrate_enabled and (not has_init or cfg.recalibrate_on_init):
             self.calibrate(model)
         return Z3DTrainModule(
-            model, depth_loss_weight=cfg.depth_loss_weight, depth_grad_loss_weight=cfg.depth_grad_loss_weight
+            model,
+            depth_loss_weight=cfg.depth_loss_weight,
+            depth_grad_loss_weight=cfg.depth_grad_loss_weight,
+            flow_loss_weighting=cfg.flow_loss_weighting,
         )
 
     def train_dataset(self) -> Dataset:
