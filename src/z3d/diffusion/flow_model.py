@@ -67,11 +67,12 @@ class FrozenEncoderFlowModel(nn.Module):
         target_geometry: torch.Tensor | None = None,
         source_geometry: torch.Tensor | None = None,
         return_x0: bool = False,
+        weighting: str = "velocity",
     ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Velocity MSE of one batch (one generator per sample: noise independent of batching).
 
-        With ``return_x0``, also the implied clean tokens (standardised) and σ, as
-        :func:`~z3d.diffusion.objective.flow_matching_loss`.
+        With ``return_x0``, also the implied clean tokens (standardised) and σ; ``weighting``
+        ``"x0"``: the clean tokens' MSE instead; as :func:`~z3d.diffusion.objective.flow_matching_loss`.
 
         Shapes:
             sources ``L x [B, S_src, P, C_src]``, x0_tokens ``[B, S_tgt, P, C]``, pose12 ``[B, S_tgt, 12]``.
@@ -80,6 +81,7 @@ class FrozenEncoderFlowModel(nn.Module):
         return flow_matching_loss(
             self.denoiser, x0, sources, pose12, grid=grid, generators=generators, flow=self.config.flow,
             target_geometry=target_geometry, source_geometry=source_geometry, return_x0=return_x0,
+            weighting=weighting,
         )  # fmt: skip
 
     @torch.no_grad()

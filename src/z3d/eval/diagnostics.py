@@ -112,9 +112,14 @@ def _samples(root, config: DiagnosticsConfig, split: str) -> list[tuple[str, Z3D
     return out
 
 
+def _metric_scale(sample: Z3DSample) -> float:
+    """Source 0's median GT depth: the caller's units, as ``z3d eval`` hands them over."""
+    return float(source_depth_scale(sample.sources.depth[None], sample.sources.valid[None])[0])
+
+
 def _predict(pipeline: Z3DPipeline, sample: Z3DSample, *, seed: int, num_steps: int, num_samples: int = 1):
     src, tgt = sample.sources, sample.targets
-    scale = float(source_depth_scale(src.depth[None], src.valid[None])[0])
+    scale = _metric_scale(sample)
     return pipeline(
         src.images, targets_cam_from_world=tgt.cam_from_world, targets_K=tgt.K,
         source_cam_from_world=src.cam_from_world, metric_scale=scale,
@@ -186,9 +191,10 @@ def fit(pipeline: Z3DPipeline, train_samples, test_samples, config: DiagnosticsC
             rows["z3d"].append(
                 _score(_predict(pipeline, s, seed=seed, num_steps=config.num_steps).depth, s, config)
             )
-            scale = float(source_depth_scale(s.sources.depth[None], s.sources.valid[None])[0])
             for ref, method in references.items():
-                rows[ref].append(_score(method.predict(s, scale=scale, seed=seed).depth, s, config))
+                rows[ref].append(
+                    _score(method.predict(s, scale=_metric_scale(s), seed=seed).depth, s, config)
+                )
         z3d, oracle = _mean(rows["z3d"], ABS_REL), _mean(rows["oracle"], ABS_REL)
         out[f"{name}_abs_rel"] = z3d
         out[f"{name}_oracle_abs_rel"] = oracle

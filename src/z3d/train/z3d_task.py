@@ -32,6 +32,7 @@ from torch.utils.data import Dataset
 
 from z3d.backbones.base import fill_taps
 from z3d.diffusion.dit import dit_tiny, dit_vggt_1b
+from z3d.diffusion.objective import FLOW_LOSS_WEIGHTINGS
 from z3d.losses import multiscale_gradient_l1
 from z3d.model import Z3DConfig, Z3DModel, relative_pose12
 from z3d.train.features import (
@@ -49,7 +50,6 @@ from z3d.utils.config import config_to_dict
 from z3d.utils.io import resolve_model_dir
 
 log = logging.getLogger(__name__)
-FLOW_LOSS_WEIGHTINGS = ("velocity", "x0")
 RUN_CONFIG_NAME = "run_config.json"  # the run directory's resolved config (as every `z3d train` family)
 
 
@@ -306,10 +306,6 @@ class Z3DTrainModule(nn.Module):
         flow_loss_weighting: str = "velocity",
     ) -> None:
         super().__init__()
-        if flow_loss_weighting not in FLOW_LOSS_WEIGHTINGS:
-            raise ValueError(
-                f"flow_loss_weighting: expected one of {FLOW_LOSS_WEIGHTINGS}, got {flow_loss_weighting!r}"
-            )
         self.flow_loss_weighting = flow_loss_weighting
         self.denoiser = model.denoiser
         self.standardizer = model.standardizer
@@ -341,20 +337,15 @@ class Z3DTrainModule(nn.Module):
         )  # [B, S_tgt, 12]
         tgt_geo, src_geo = self._camera_geometry(batch, taps, grid)
         with_depth = self.depth_loss_weight > 0 or self.depth_grad_loss_weight > 0
-        x0_weighted = self.flow_loss_weighting == "x0"
         out = z3d.flow_loss(
             list(taps), tokens, pose12, grid=grid, generators=generators,
             target_geometry=None if tgt_geo is None else tgt_geo.to(device),
             source_geometry=None if src_geo is None else src_geo.to(device),
-            return_x0=with_depth or x0_weighted,
+            return_x0=with_depth, weighting=self.flow_loss_weighting,
         )  # fmt: skip
-        if not (with_depth or x0_weighted):
+        if not with_depth:
             return out
         flow_mse, x0_hat, _ = out
-        if x0_weighted:  # [B, S_tgt, P, C] standardised, every σ alike
-            flow_mse = torch.mean((x0_hat - z3d.standardizer.normalize(tokens.float())) ** 2)
-        if not with_depth:
-            return flow_mse
         residual = decoded_log_depth_residual(
             z3d, x0_hat, tokens, grid=grid, sources=taps
         )  # [B, S_tgt, H, W]
