@@ -25,7 +25,12 @@
 # view (the shipped Z3D): features_1to1_render, z3d_render_s1, features_2to4_1600_render, z3d_render_s2;
 # its untrained start: z3d_render_init; five times as long: z3d_render2000_s1,
 # z3d_render2000_s2; with 8 DiT blocks: z3d_render_depth8_s1; with the clean-token
-# MSE: z3d_render_x0_s1 (THREADS=2 where either runs alone).
+# MSE: z3d_render_x0_s1; at five times the learning rate: z3d_render_lr1e3_s1; with the training
+# sigmas drawn nearer 1: z3d_render_lm1_s1; with a share of them at exactly 1: half,
+# z3d_render_one50_s1 (its stage 2: z3d_render_one50_s2; 1200 steps: z3d_render_one50_1200_s1),
+# all (a regressor of the conditional mean), z3d_render_one100_s1 (1200 steps:
+# z3d_render_one100_1200_s1; on 600 rooms: world_600 features_1to1_600_6400_render
+# z3d_render_one100_600_s1) (THREADS=2 where one runs alone).
 # BF16=1 encodes the caches under bf16 autocast (only where the CPU has AMX; fp32 elsewhere).
 # Re-runnable: a finished run (OUT/model/config.json) is skipped, a begun one (a non-empty OUT)
 # resumes from its last checkpoint (from step 0 when it has none: `z3d train` refuses a non-empty
@@ -377,19 +382,52 @@ step_z3d_render2000_s1() {
     --set train.seed=0 --set train.steps=2000 --set train.val_every=0 --set train.ckpt_every=250 \
     --set train.keep_checkpoints=8 --set train.ema_decay=0.99 "${RENDER[@]}"
 }
-# The shipped stage 1 with 8 DiT blocks instead of 4 (the capacity arm of the same section).
-step_z3d_render_depth8_s1() {
-  train "$R/render_depth8_s1" z3d train z3d --config toy --stage 1 --backbone "$BB" --data "$D" \
-    --features "$C/toy_1to1_train_render" --out "$R/render_depth8_s1" --threads "${THREADS:-1}" \
-    --set train.seed=0 --set train.steps=400 --set train.val_every=0 --set train.ckpt_every=100 \
-    --set train.ema_decay=0.99 --set model.dit.depth=8 "${RENDER[@]}"
+# One change to the shipped stage 1 (the arms of "Five times the stage-1 steps" and "What the
+# denoiser fits" in docs/models.md): NAME STEPS CKPT_EVERY [--set ...]; the run is $R/NAME.
+render_arm() {
+  local name=$1 steps=$2 every=$3
+  shift 3
+  train "$R/$name" z3d train z3d --config toy --stage 1 --backbone "$BB" --data "$D" \
+    --features "$C/toy_1to1_train_render" --out "$R/$name" --threads "${THREADS:-1}" \
+    --set train.seed=0 --set train.steps="$steps" --set train.val_every=0 --set train.ckpt_every="$every" \
+    --set train.ema_decay=0.99 "$@" "${RENDER[@]}"
 }
-# The shipped stage 1 with the clean-token MSE instead of the velocity MSE (every sigma alike).
-step_z3d_render_x0_s1() {
-  train "$R/render_x0_s1" z3d train z3d --config toy --stage 1 --backbone "$BB" --data "$D" \
-    --features "$C/toy_1to1_train_render" --out "$R/render_x0_s1" --threads "${THREADS:-1}" \
+# 8 DiT blocks instead of 4; the clean-token MSE instead of the velocity MSE (every sigma alike).
+step_z3d_render_depth8_s1() { render_arm render_depth8_s1 400 100 --set model.dit.depth=8; }
+step_z3d_render_x0_s1() { render_arm render_x0_s1 400 100 --set flow_loss_weighting=x0; }
+# Learning rate 1e-3 instead of 2e-4 (the same warm-up and decay).
+step_z3d_render_lr1e3_s1() { render_arm render_lr1e3_s1 400 100 --set train.optim.lr=1e-3; }
+# The training sigmas' logit-normal centred at 1 instead of 0.
+step_z3d_render_lm1_s1() { render_arm render_lm1_s1 400 100 --set model.flow.logit_mean=1.0; }
+# A share of the training samples at sigma = 1 (the conditional mean): half, all; for 1200 steps,
+# every 300th step's checkpoint kept.
+step_z3d_render_one50_s1() { render_arm render_one50_s1 400 100 --set model.flow.train_sigma_one_fraction=0.5; }
+step_z3d_render_one100_s1() { render_arm render_one100_s1 400 100 --set model.flow.train_sigma_one_fraction=1.0; }
+step_z3d_render_one100_1200_s1() {
+  render_arm render_one100_1200_s1 1200 300 --set train.keep_checkpoints=4 \
+    --set model.flow.train_sigma_one_fraction=1.0
+}
+step_z3d_render_one50_1200_s1() {
+  render_arm render_one50_1200_s1 1200 300 --set train.keep_checkpoints=4 \
+    --set model.flow.train_sigma_one_fraction=0.5
+}
+step_z3d_render_one50_s2() {
+  train "$R/render_one50_s2" z3d train z3d --config toy --stage 2 --backbone "$BB" --data "$D" \
+    --features "$C/toy_2to4_train_1600_render" --init "$R/render_one50_s1/model" --out "$R/render_one50_s2" \
+    --threads "${THREADS:-1}" --set train.seed=0 --set train.steps=600 --set train.ckpt_every=100 \
+    --set model.flow.train_sigma_one_fraction=0.5 "${RENDER[@]}"
+}
+# The regressor on 600 rooms, each of 6400 samples seen once (world_600 first).
+step_features_1to1_600_6400_render() {
+  [[ -f $C/toy_1to1_train_600_6400_render/index.json ]] && { echo "skip cache 1to1 600 6400 render (finished)"; return; }
+  timed features_1to1_600_6400_render z3d features --backbone "$BB" --data "$D600" --split train --setting 1to1 \
+    --length 6400 --out "$C/toy_1to1_train_600_6400_render" --render-tokens ${BF16:+--bf16} --batch-size 16
+}
+step_z3d_render_one100_600_s1() {
+  train "$R/render_one100_600_s1" z3d train z3d --config toy --stage 1 --backbone "$BB" --data "$D600" \
+    --features "$C/toy_1to1_train_600_6400_render" --out "$R/render_one100_600_s1" --threads "${THREADS:-1}" \
     --set train.seed=0 --set train.steps=400 --set train.val_every=0 --set train.ckpt_every=100 \
-    --set train.ema_decay=0.99 --set flow_loss_weighting=x0 "${RENDER[@]}"
+    --set train.ema_decay=0.99 --set model.flow.train_sigma_one_fraction=1.0 "${RENDER[@]}"
 }
 step_z3d_render2000_s2() {
   train "$R/render2000_s2" z3d train z3d --config toy --stage 2 --backbone "$BB" --data "$D" \

@@ -12,7 +12,7 @@ SCRIPTS = sorted((Path(__file__).resolve().parents[1] / "docs" / "analysis").glo
 
 
 def test_there_are_analysis_scripts() -> None:
-    assert {p.name for p in SCRIPTS} >= {"seen_pixels.py", "seen_tolerance.py"}
+    assert {p.name for p in SCRIPTS} >= {"fit_subset.py", "seen_pixels.py", "seen_tolerance.py"}
 
 
 @pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: p.name)

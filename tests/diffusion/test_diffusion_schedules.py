@@ -93,6 +93,28 @@ def test_training_sigmas(sampling: str) -> None:
     assert torch.allclose(shifted, shift_sigmas(raw, alpha))  # same draws, then shifted
 
 
+@pytest.mark.parametrize("fraction", [0.25, 1.0])
+def test_training_sigmas_at_one(fraction: float) -> None:
+    """A share of the draws is exactly 1; the others are the density's own draws, unchanged."""
+    density = sample_training_sigmas(
+        20000, shift=2.0, config=FlowMatchingConfig(), generator=torch.Generator().manual_seed(5)
+    )
+    config = FlowMatchingConfig(train_sigma_one_fraction=fraction)
+    mixed = sample_training_sigmas(
+        20000, shift=2.0, config=config, generator=torch.Generator().manual_seed(5)
+    )
+    at_one = mixed == 1.0
+    assert float(at_one.float().mean()) == pytest.approx(fraction, abs=0.015)
+    assert bool((density < 1.0).all())  # the density alone never reaches 1
+    assert torch.equal(mixed[~at_one], density[~at_one])
+
+
+def test_training_sigmas_at_one_refuses_a_share_outside_0_1() -> None:
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="train_sigma_one_fraction"):
+            FlowMatchingConfig(train_sigma_one_fraction=bad)
+
+
 def test_inference_sigmas_grids() -> None:
     alpha = dimension_shift(1, 1369, 2048)
     single = inference_sigmas(50, shift=alpha, schedule="single_shift")

@@ -34,6 +34,10 @@ class FlowMatchingConfig:
         train_sigma_sampling: density of the training σ before the shift.
         logit_mean: mean of the logit-normal density.
         logit_std: standard deviation of the logit-normal density.
+        train_sigma_one_fraction: the share of training samples whose σ is exactly 1 (pure
+            noise), drawn after the density: there the clean estimate is the conditional mean,
+            what the sampler's first step returns. 0 (the paper's) draws nothing more; 1 makes
+            the denoiser a regressor of the conditional mean (not a generative model).
         shift_base_dim: the reference dimension ``n`` of ``α = sqrt(m / n)``.
         shift: a fixed α; ``None`` derives it from the diffused tensor (``dimension_shift``).
         inference_schedule: ``"single_shift"`` (the shift applied once, RAE's grid) or
@@ -48,6 +52,7 @@ class FlowMatchingConfig:
     train_sigma_sampling: TrainSigmaSampling = "logit_normal"
     logit_mean: float = 0.0
     logit_std: float = 1.0
+    train_sigma_one_fraction: float = 0.0
     shift_base_dim: int = 4096
     shift: float | None = None
     inference_schedule: InferenceSchedule = "single_shift"
@@ -65,6 +70,10 @@ class FlowMatchingConfig:
             raise ValueError(f"FlowMatchingConfig.inference_schedule: unknown {self.inference_schedule!r}")
         if not self.logit_std > 0:
             raise ValueError(f"FlowMatchingConfig.logit_std must be > 0, got {self.logit_std}")
+        if not 0.0 <= self.train_sigma_one_fraction <= 1.0:
+            raise ValueError(
+                f"FlowMatchingConfig.train_sigma_one_fraction must be in [0, 1], got {self.train_sigma_one_fraction}"
+            )
         if self.shift is not None and not self.shift > 0:
             raise ValueError(f"FlowMatchingConfig.shift must be > 0, got {self.shift}")
         for name in ("shift_base_dim", "num_inference_steps", "num_train_timesteps"):
@@ -167,7 +176,11 @@ def sample_training_sigmas(
         sigma = torch.sigmoid(config.logit_mean + config.logit_std * normal)
     else:
         sigma = torch.rand(batch_size, generator=generator, device=device)
-    return shift_sigmas(sigma, shift)
+    sigma = shift_sigmas(sigma, shift)
+    if config.train_sigma_one_fraction > 0:
+        at_one = torch.rand(batch_size, generator=generator, device=device) < config.train_sigma_one_fraction
+        sigma = torch.where(at_one, torch.ones_like(sigma), sigma)
+    return sigma
 
 
 def inference_sigmas(
