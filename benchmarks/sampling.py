@@ -185,22 +185,36 @@ def warm_up(case: Case, model: DiT, dtype: torch.dtype, *, device: torch.device)
 def time_sampling(
     case: Case, model: DiT, dtype: torch.dtype, *, use_cache: bool, device: torch.device
 ) -> dict:
-    """Time one sampling run of ``case.num_steps`` steps, and the cache's precompute alone."""
+    """Time one sampling run of ``case.num_steps`` steps, and the cache's precompute inside it.
+
+    The precompute is timed where the sampler calls it (``model.precompute_context`` wrapped for
+    the run), so the steps' time, total minus precompute, comes from one run and stays positive
+    however loaded the machine is.
+    """
     problem = _problem(case, device)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
-    with torch.no_grad(), _autocast(device, dtype):
-        precompute = 0.0
-        if use_cache:
-            start = time.perf_counter()
-            model.precompute_context(problem["sources"], source_grid=case.grid)
-            _sync(device)
-            precompute = time.perf_counter() - start
-        start = time.perf_counter()
-        sample_tokens(model, **problem, num_steps=case.num_steps, use_cache=use_cache)
+    precompute = [0.0]
+    original = model.precompute_context
+
+    def timed_precompute(*args, **kwargs):
         _sync(device)
-        total = time.perf_counter() - start
-    result = {"total_s": total, "precompute_s": min(precompute, total)}
+        start = time.perf_counter()
+        out = original(*args, **kwargs)
+        _sync(device)
+        precompute[0] += time.perf_counter() - start
+        return out
+
+    model.precompute_context = timed_precompute  # an instance attribute shadows the method
+    try:
+        with torch.no_grad(), _autocast(device, dtype):
+            start = time.perf_counter()
+            sample_tokens(model, **problem, num_steps=case.num_steps, use_cache=use_cache)
+            _sync(device)
+            total = time.perf_counter() - start
+    finally:
+        del model.precompute_context
+    result = {"total_s": total, "precompute_s": precompute[0]}
     if device.type == "cuda":
         result["peak_memory_gib"] = torch.cuda.max_memory_allocated(device) / 2**30
     return result
@@ -221,7 +235,6 @@ def _fastest(
     the least disturbed, and interleaving exposes both kinds to the same load.
     """
     best: dict[bool, dict] = {}
-    fastest_precompute: dict[bool, float] = {}
     matmul = 0.0
     for _ in range(case.repeats):
         seconds = matmul_seconds / case.repeats
@@ -230,13 +243,8 @@ def _fastest(
             timing = time_sampling(case, model, dtype, use_cache=use_cache, device=device)
             if use_cache not in best or timing["total_s"] < best[use_cache]["total_s"]:
                 best[use_cache] = timing
-            previous = fastest_precompute.get(use_cache, timing["precompute_s"])
-            fastest_precompute[use_cache] = min(previous, timing["precompute_s"])
-    for use_cache, timing in best.items():
-        # The fastest precompute of all repeats: one disturbed precompute measurement must not
-        # eat the fastest run's step time (on a loaded machine it can exceed that run's steps).
-        timing["precompute_s"] = fastest_precompute[use_cache]
-        timing["per_step_s"] = max(timing["total_s"] - timing["precompute_s"], 0.0) / case.num_steps
+    for timing in best.values():
+        timing["per_step_s"] = (timing["total_s"] - timing["precompute_s"]) / case.num_steps
     return best, matmul
 
 
