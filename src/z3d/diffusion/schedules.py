@@ -179,7 +179,7 @@ def sample_training_sigmas(
     sigma = shift_sigmas(sigma, shift)
     if config.train_sigma_one_fraction > 0:
         at_one = torch.rand(batch_size, generator=generator, device=device) < config.train_sigma_one_fraction
-        sigma = torch.where(at_one, torch.ones_like(sigma), sigma)
+        sigma = sigma.masked_fill(at_one, 1.0)
     return sigma
 
 

@@ -187,14 +187,12 @@ def fit(pipeline: Z3DPipeline, train_samples, test_samples, config: DiagnosticsC
     for name, samples in (("train", train_samples), ("held_out", test_samples)):
         rows: dict[str, list[dict[str, float]]] = {"z3d": [], "oracle": [], "reprojection": []}
         for sid, s in samples:
-            seed = sample_seed(config.seed, sid)
+            seed, scale = sample_seed(config.seed, sid), _metric_scale(s)
             rows["z3d"].append(
                 _score(_predict(pipeline, s, seed=seed, num_steps=config.num_steps).depth, s, config)
             )
             for ref, method in references.items():
-                rows[ref].append(
-                    _score(method.predict(s, scale=_metric_scale(s), seed=seed).depth, s, config)
-                )
+                rows[ref].append(_score(method.predict(s, scale=scale, seed=seed).depth, s, config))
         z3d, oracle = _mean(rows["z3d"], ABS_REL), _mean(rows["oracle"], ABS_REL)
         out[f"{name}_abs_rel"] = z3d
         out[f"{name}_oracle_abs_rel"] = oracle
