@@ -21,13 +21,15 @@
 # dd_s2_long, z3d_warp_dl10_s1, z3d_warp_dl10_s2; chosen on validation rooms: world_val, world_600,
 # features_1to1_600_6400, z3d_regularisation; DD with the rays: dd_rays_s1, dd_rays_s2; and an output
 # convolution: dd_conv_s1, dd_conv_s2; and the rendered view's depth: dd_render_s1, dd_render_s2 (at Z3D's
-# recipe: dd_render400_s1, dd_render400_s2; untrained: dd_render_init); the rendered
+# recipe: dd_render400_s1, dd_render400_s2; untrained: dd_render_init; half at sigma = 1 for 1200
+# steps: dd_render_one50_1200_s1, dd_render_one50_1200_s2); the rendered
 # view (the shipped Z3D): features_1to1_render, z3d_render_s1, features_2to4_1600_render, z3d_render_s2;
 # its untrained start: z3d_render_init; five times as long: z3d_render2000_s1,
 # z3d_render2000_s2; with 8 DiT blocks: z3d_render_depth8_s1; with the clean-token
 # MSE: z3d_render_x0_s1; at five times the learning rate: z3d_render_lr1e3_s1; with the training
 # sigmas drawn nearer 1: z3d_render_lm1_s1; with a share of them at exactly 1: half,
-# z3d_render_one50_s1 (its stage 2: z3d_render_one50_s2; 1200 steps: z3d_render_one50_1200_s1),
+# z3d_render_one50_s1 (its stage 2: z3d_render_one50_s2; 1200 steps: z3d_render_one50_1200_s1, its stage 2:
+# z3d_render_one50_1200_s2),
 # all (a regressor of the conditional mean), z3d_render_one100_s1 (1200 steps:
 # z3d_render_one100_1200_s1; on 600 rooms: world_600 features_1to1_600_6400_render
 # z3d_render_one100_600_s1) (THREADS=2 where one runs alone).
@@ -339,6 +341,18 @@ step_dd_render400_s2() {
   train "$R/dd_render400_s2" z3d train dd --preset dd_toy_2to4 --data "$D" --backbone "$BB" \
     --init "$R/dd_render400_s1/model" --out "$R/dd_render400_s2" --threads 1 --steps 600 "${DD_RENDER[@]}"
 }
+# The same DD with half its training samples at sigma = 1 for 1200 stage-1 steps (the new Z3D's budget
+# and option, not Z3D-specific), then 600 stage-2 steps with the same share.
+DD_ONE50=(--set model.flow.train_sigma_one_fraction=0.5)
+step_dd_render_one50_1200_s1() {
+  train "$R/dd_render_one50_1200_s1" z3d train dd --data "$D" --backbone "$BB" --out "$R/dd_render_one50_1200_s1" \
+    --threads 1 --steps 1200 --set train.ema_decay=0.99 "${DD_RENDER[@]}" --set train.ckpt_every=300 "${DD_ONE50[@]}"
+}
+step_dd_render_one50_1200_s2() {
+  train "$R/dd_render_one50_1200_s2" z3d train dd --preset dd_toy_2to4 --data "$D" --backbone "$BB" \
+    --init "$R/dd_render_one50_1200_s1/model" --out "$R/dd_render_one50_1200_s2" --threads 1 --steps 600 \
+    "${DD_RENDER[@]}" "${DD_ONE50[@]}"
+}
 
 # The rendered view (rays_render, docs/models.md): the target views rendered from the sources by
 # their 3DFM depth, encoded by the 3DFM, hand the denoiser a token of the target's own view; the
@@ -416,6 +430,13 @@ step_z3d_render_one50_s2() {
     --features "$C/toy_2to4_train_1600_render" --init "$R/render_one50_s1/model" --out "$R/render_one50_s2" \
     --threads "${THREADS:-1}" --set train.seed=0 --set train.steps=600 --set train.ckpt_every=100 \
     --set model.flow.train_sigma_one_fraction=0.5 "${RENDER[@]}"
+}
+# Its stage 2 from the 1200-step stage 1 (the same share at sigma = 1).
+step_z3d_render_one50_1200_s2() {
+  train "$R/render_one50_1200_s2" z3d train z3d --config toy --stage 2 --backbone "$BB" --data "$D" \
+    --features "$C/toy_2to4_train_1600_render" --init "$R/render_one50_1200_s1/model" \
+    --out "$R/render_one50_1200_s2" --threads "${THREADS:-1}" --set train.seed=0 --set train.steps=600 \
+    --set train.ckpt_every=100 --set model.flow.train_sigma_one_fraction=0.5 "${RENDER[@]}"
 }
 # The regressor on 600 rooms, each of 6400 samples seen once (world_600 first).
 step_features_1to1_600_6400_render() {

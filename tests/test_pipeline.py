@@ -388,3 +388,33 @@ def test_keep_seen_depth_and_its_config() -> None:
         with pytest.raises(ValueError, match="seen_tolerance"):
             Z3DConfig(backbone_arch="vggt_toy", dit=dit, seen_tolerance=bad)
     assert Z3DConfig(backbone_arch="vggt_toy", dit=dit, seen_tolerance=0.1).seen_tolerance == 0.1
+
+
+def test_conditional_mean_is_the_first_steps_estimate_with_the_samples_spread(pipe, image_paths) -> None:
+    """point_estimate="conditional_mean": depth is the 1-step sample's; samples and std are the N-step ones."""
+    cams = _cameras(3)
+    kw = dict(targets_cam_from_world=cams[1:], targets_K=_K(2), source_cam_from_world=cams[:1], num_samples=3,
+              seed=5)  # fmt: skip
+    sampled = pipe(image_paths[:1], num_steps=4, **kw)
+    one_step = pipe(image_paths[:1], num_steps=1, **kw)
+    mean = pipe(image_paths[:1], num_steps=4, point_estimate="conditional_mean", **kw)
+    torch.testing.assert_close(mean.depth, one_step.depth_samples.mean(dim=0))
+    torch.testing.assert_close(mean.depth_samples, sampled.depth_samples)
+    torch.testing.assert_close(mean.depth_std, sampled.depth_std)
+    assert not torch.allclose(mean.depth, sampled.depth)  # the 4-step samples' mean is another map
+    # The model's config sets the default; the call overrides it.
+    import dataclasses
+
+    config = pipe.model.config
+    try:
+        pipe.model.config = dataclasses.replace(config, point_estimate="conditional_mean")
+        torch.testing.assert_close(pipe(image_paths[:1], num_steps=4, **kw).depth, mean.depth)
+        torch.testing.assert_close(
+            pipe(image_paths[:1], num_steps=4, point_estimate="samples", **kw).depth, sampled.depth
+        )
+    finally:
+        pipe.model.config = config
+    with pytest.raises(ValueError, match="point_estimate: unknown 'median'"):
+        pipe(image_paths[:1], num_steps=1, point_estimate="median", **kw)
+    with pytest.raises(ValueError, match="point_estimate"):
+        Z3DConfig(backbone_arch="vggt_toy", dit=dit_tiny(64, depth=1, num_heads=2), point_estimate="median")

@@ -119,12 +119,23 @@ def test_bundle_sets_the_z3d_seen_tolerance(eval_bundle, tmp_path):
     src = read_bundle(eval_bundle)
     args = ["bundle", "--backbone", str(src.backbone_dir), "--z3d-1to1", str(src.model_dir("z3d_1to1"))]
     result = CliRunner().invoke(
-        app, [*args, "--out", str(tmp_path / "st"), "--z3d-seen-tolerance", "0.1", "--z3d-fill", "zeros"]
-    )
+        app,
+        [*args, "--out", str(tmp_path / "st"), "--z3d-seen-tolerance", "0.1", "--z3d-fill", "zeros",
+         "--z3d-point-estimate", "conditional_mean"],
+    )  # fmt: skip
     assert result.exit_code == 0, result.output
     config = Z3DPipeline.from_pretrained(read_bundle(tmp_path / "st").model_dir("z3d_1to1")).model.config
-    assert config.seen_tolerance == 0.1 and config.fill == "zeros"
+    assert (
+        config.seen_tolerance == 0.1
+        and config.fill == "zeros"
+        and config.point_estimate == "conditional_mean"
+    )
     assert Z3DPipeline.from_pretrained(src.model_dir("z3d_1to1")).model.config.seen_tolerance is None
+    result = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "pe"), "--z3d-point-estimate", "median"])
+    assert result.exit_code != 0 and "point_estimate: 'median' is not one of" in " ".join(
+        result.output.split()
+    )
+    assert "Traceback" not in result.output and not (tmp_path / "pe").exists()
     result = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "bad"), "--z3d-seen-tolerance", "-1"])
     assert result.exit_code != 0 and "seen_tolerance" in result.output and "Traceback" not in result.output
     assert not (tmp_path / "bad").exists()

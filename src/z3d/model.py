@@ -49,6 +49,11 @@ from z3d.utils.shapes import check_shapes
 # ``camera_conditioning="rays_render"``; an inference choice, the training loss refuses it).
 Z3DFill = Literal["replicate", "zeros", "source_mean", "rendered"]
 assert set(get_args(Z3DFill)) == {*FILL_MODES, "rendered"}
+# The depth a pipeline call reports (an inference choice on a trained model, like the fill):
+# ``"samples"``, the mean of its samples (the paper's); ``"conditional_mean"``, the denoiser's
+# clean estimate at σ = 1 decoded, E[x0 | sources, pose] (the flow objective's minimiser there),
+# the samples kept for the per-pixel spread.
+Z3DPointEstimate = Literal["samples", "conditional_mean"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -65,6 +70,9 @@ class Z3DConfig:
             pixel and a sample's depth there is within this fraction of it, the sample takes
             the reprojected depth (:func:`keep_seen_depth`; an inference choice on a trained
             model, like ``fill``).
+        point_estimate: what a pipeline call reports as depth (``Z3DPointEstimate``):
+            ``"samples"`` (the paper: the mean of the samples) or ``"conditional_mean"``
+            (the decoded clean estimate of the sampler's first evaluation, at σ = 1).
     """
 
     backbone_arch: str = "vggt"
@@ -72,6 +80,7 @@ class Z3DConfig:
     flow: FlowMatchingConfig = field(default_factory=FlowMatchingConfig)
     fill: Z3DFill = "replicate"
     seen_tolerance: float | None = None
+    point_estimate: Z3DPointEstimate = "samples"
 
     def __post_init__(self) -> None:
         if self.seen_tolerance is not None and not (
@@ -81,6 +90,11 @@ class Z3DConfig:
         ):
             raise ValueError(
                 f"Z3DConfig.seen_tolerance: expected None or a number > 0, got {self.seen_tolerance!r}"
+            )
+        if self.point_estimate not in get_args(Z3DPointEstimate):
+            raise ValueError(
+                f"Z3DConfig.point_estimate: expected one of {get_args(Z3DPointEstimate)}, "
+                f"got {self.point_estimate!r}"
             )
         if self.fill == "rendered" and self.dit.camera_conditioning != "rays_render":
             raise ValueError(

@@ -14,7 +14,9 @@ What a call does, in order:
 5. Sample target tokens ``num_samples`` times (flow matching, ``num_steps`` steps of the
    chosen ``solver``: Euler by default, :mod:`z3d.diffusion.sampling`),
    decode them with the frozen DPT head, return depth in the caller's units, and the
-   per-pixel mean and standard deviation across samples.
+   per-pixel mean and standard deviation across samples. With ``point_estimate=
+   "conditional_mean"`` the depth is instead the decoded clean estimate of the sampler's first
+   evaluation (σ = 1, the denoiser's E[x0 | sources, pose]), the samples giving the spread.
 
 A saved pipeline is a directory: ``config.json`` (the :class:`~z3d.model.Z3DConfig`, the
 preprocessing, free metadata) + ``model.safetensors`` (denoiser + token standardiser) +
@@ -28,7 +30,7 @@ from collections.abc import Callable, Sequence
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import torch
 from PIL import Image
@@ -46,7 +48,14 @@ from z3d.geometry.cameras import (
     validate_intrinsics,
 )
 from z3d.geometry.rays import reprojected_depth
-from z3d.model import Z3DConfig, Z3DModel, keep_seen_depth, relative_pose12, render_target_taps
+from z3d.model import (
+    Z3DConfig,
+    Z3DModel,
+    Z3DPointEstimate,
+    keep_seen_depth,
+    relative_pose12,
+    render_target_taps,
+)
 from z3d.utils.config import config_from_dict, config_to_dict
 from z3d.utils.io import CONFIG_NAME, WEIGHTS_NAME, atomic_dir, read_json_object
 from z3d.utils.runtime import bf16_supported
@@ -84,7 +93,9 @@ class Z3DPrediction:
     """What one pipeline call returns (CPU float32 tensors; OpenCV cameras, K in pixels).
 
     Attributes:
-        depth: z-depth at every target in the caller's units (mean over samples).
+        depth: z-depth at every target in the caller's units: the mean over samples, or with
+            ``point_estimate="conditional_mean"`` the mean over samples of the decoded
+            conditional mean (each sample's σ = 1 estimate).
         depth_std: per-pixel standard deviation across samples (``num_samples > 1``, else None).
         depth_samples: every sample's depth.
         depth_conf: the DPT head's confidence, averaged over samples.
@@ -236,8 +247,9 @@ def set_z3d_options(payload: dict[str, Any], *, where: str = "config.json", **op
     """A pipeline ``config.json`` payload with ``z3d`` fields set, checked as loading checks it.
 
     For :func:`z3d.zoo.write_bundle`'s ``edit_config`` (``z3d bundle --z3d-fill`` /
-    ``--z3d-seen-tolerance``): the inference choices made on a trained model
-    (``Z3DConfig.fill``, ``"rendered"`` only with ``rays_render``; ``Z3DConfig.seen_tolerance``).
+    ``--z3d-seen-tolerance`` / ``--z3d-point-estimate``): the inference choices made on a trained
+    model (``Z3DConfig.fill``, ``"rendered"`` only with ``rays_render``; ``Z3DConfig.seen_tolerance``;
+    ``Z3DConfig.point_estimate``).
     """
     if payload.get("format") != FORMAT or not isinstance(payload.get("z3d"), dict):
         raise ValueError(f"{where}: not a Z3D pipeline config (field 'format' must be {FORMAT!r})")
@@ -516,6 +528,7 @@ class Z3DPipeline:
         target_names: Sequence[str] | None = None,
         progress: ProgressFn | None = None,
         fov_tolerance: float | None = FOV_TOLERANCE,
+        point_estimate: Z3DPointEstimate | None = None,
     ) -> Z3DPrediction:
         """Synthesise depth at every target camera.
 
@@ -547,6 +560,8 @@ class Z3DPipeline:
             fov_tolerance: largest relative difference between a target's field of view and
                 the sources' (the 3DFM's estimate) when the model's camera conditioning is
                 ``pose12`` (it ignores target intrinsics); None skips the check.
+            point_estimate: what ``depth`` is (``"samples"`` | ``"conditional_mean"``);
+                default the model's ``Z3DConfig.point_estimate``.
 
         Returns:
             A :class:`Z3DPrediction`.
@@ -559,6 +574,11 @@ class Z3DPipeline:
             targets_cam_from_world, targets_K, source_cam_from_world, source_depth, metric_scale,
             num_steps=num_steps, num_samples=num_samples, solver=solver,
         )  # fmt: skip
+        point_estimate = self.model.config.point_estimate if point_estimate is None else point_estimate
+        if point_estimate not in get_args(Z3DPointEstimate):
+            raise ValueError(
+                f"point_estimate: unknown {point_estimate!r} (known: {', '.join(get_args(Z3DPointEstimate))})"
+            )
         src_images, orig_size = self._load_images(images)
         num_src = src_images.shape[0]
         if num_src > self.model.config.dit.max_views:
@@ -579,7 +599,7 @@ class Z3DPipeline:
         return self._run(
             src_images, tgt_pose, K_out, src_pose, src_depth, metric_scale,
             num_steps=num_steps, num_samples=num_samples, seed=seed, solver=solver, names=names,
-            progress=progress, fov_tolerance=fov_tolerance,
+            progress=progress, fov_tolerance=fov_tolerance, point_estimate=point_estimate,
         )  # fmt: skip
 
     def _run(
@@ -598,6 +618,7 @@ class Z3DPipeline:
         names: list[str],
         progress: ProgressFn | None = None,
         fov_tolerance: float | None = FOV_TOLERANCE,
+        point_estimate: Z3DPointEstimate = "samples",
     ) -> Z3DPrediction:
         from z3d.diffusion.sampling import sample_tokens
 
@@ -652,14 +673,15 @@ class Z3DPipeline:
             render_tokens=None if rendered is None else rendered[backbone.target_tap],
         )  # fmt: skip  # [1, S_tgt, P, G_tgt], [1, S_src, P, G_src] (None for pose12)
         src_geo = None if src_geo is None else src_geo.to(device).expand(num_samples, *src_geo.shape[1:])
-        group, depth_chunks, conf_chunks = self.target_group_size, [], []
+        group, depth_chunks, conf_chunks, mean_chunks = self.target_group_size, [], [], []
+        with_mean = point_estimate == "conditional_mean"
         for start in range(0, S_tgt, group):
             stop = min(start + group, S_tgt)
             noise = torch.randn(stop - start, num_samples, P, C, generator=gen).transpose(
                 0, 1
             )  # [N, s, P, C]
             with timed("z3d/sampling"), self._autocast():
-                x0 = sample_tokens(
+                sampled = sample_tokens(
                     model.denoiser,
                     sources=reps,
                     pose12=pose12[start:stop].to(device)[None].expand(num_samples, -1, -1),
@@ -674,17 +696,25 @@ class Z3DPipeline:
                         else tgt_geo[:, start:stop].to(device).expand(num_samples, -1, -1, -1)
                     ),
                     source_geometry=src_geo,
+                    return_first_estimate=with_mean,
                 )
+            x0, x0_mean = sampled if with_mean else (sampled, None)  # [N, s, P, C] each
             with timed("z3d/dpt_decode"):
-                target_tokens = model.standardizer.denormalize(x0.float())  # [N, s, P, C]
-                decoded = model.decode(
-                    target_tokens, grid=grid, sources=reps,
-                    rendered_taps=None if rendered is None else [t[:, start:stop] for t in rendered],
-                )  # fmt: skip
-            depth_chunks.append(decoded.depth.float().cpu() * scale)  # [N, s, H, W]
-            conf_chunks.append(decoded.conf.float().cpu())
+                rendered_chunk = None if rendered is None else [t[:, start:stop] for t in rendered]
+                for tokens_std, out in ((x0, depth_chunks), (x0_mean, mean_chunks)):
+                    if tokens_std is None:
+                        continue
+                    decoded = model.decode(
+                        model.standardizer.denormalize(tokens_std.float()), grid=grid, sources=reps,
+                        rendered_taps=rendered_chunk,
+                    )  # fmt: skip
+                    out.append(decoded.depth.float().cpu() * scale)  # [N, s, H, W]
+                    if out is depth_chunks:
+                        conf_chunks.append(decoded.conf.float().cpu())
             for offset in range(stop - start):
-                if not bool(torch.isfinite(depth_chunks[-1][:, offset]).all()):
+                if not all(
+                    bool(torch.isfinite(c[-1][:, offset]).all()) for c in (depth_chunks, mean_chunks) if c
+                ):
                     raise ValueError(
                         f"{names[start + offset]}: the model produced non-finite depth for this target "
                         "(check its pose and intrinsics)"
@@ -698,10 +728,12 @@ class Z3DPipeline:
             src_depth_3dfm / median_3dfm, cameras["K_src"], cameras["cam_from_world_src"], cameras["K_tgt"],
             cameras["cam_from_world_tgt"], translation_scale=1.0 / pose_scale,
         )[0] * float(pose_scale[0])  # fmt: skip  # [S_tgt, H, W], the caller's units
+        means = torch.cat(mean_chunks, dim=1) if with_mean else samples  # [N, S_tgt, H, W]
         if model.config.seen_tolerance is not None:
             samples = keep_seen_depth(samples, reprojected, model.config.seen_tolerance)
+            means = keep_seen_depth(means, reprojected, model.config.seen_tolerance) if with_mean else samples
         return Z3DPrediction(
-            depth=samples.mean(dim=0),
+            depth=means.mean(dim=0),
             depth_std=samples.std(dim=0, correction=0) if num_samples > 1 else None,
             depth_samples=samples,
             depth_conf=conf.mean(dim=0),

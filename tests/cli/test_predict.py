@@ -278,3 +278,27 @@ def test_solver_option(setup, tmp_path):
     result = CliRunner().invoke(_app(), [*_args(setup, tmp_path / "bad"), "--solver", "rk4"])
     assert result.exit_code != 0 and "rk4" in _flat(result.output)
     assert not (tmp_path / "bad").exists()  # rejected before any model work
+
+
+def test_point_estimate_option(setup, tmp_path):
+    """--point-estimate conditional_mean writes the 1-step depth and the samples' std (the effect on a
+    model whose samples differ: tests/test_pipeline.py); a bad value is refused before any model work."""
+    runs = {
+        "mean": ["--point-estimate", "conditional_mean", "--steps", "3", "--num-samples", "2"],
+        "one": ["--steps", "1", "--num-samples", "2"],
+        "sampled": ["--steps", "3", "--num-samples", "2"],
+    }
+    for name, extra in runs.items():
+        result = CliRunner().invoke(_app(), [*_args(setup, tmp_path / name), *extra])
+        assert result.exit_code == 0, result.output
+    depth = {name: sorted((tmp_path / name).glob("*_depth.npy")) for name in runs}
+    assert (
+        len(depth["mean"]) == 3
+        and (tmp_path / "mean" / depth["mean"][0].name.replace("depth", "std")).exists()
+    )
+    for mean, one, sampled in zip(depth["mean"], depth["one"], depth["sampled"], strict=True):
+        np.testing.assert_allclose(np.load(mean), np.load(one), rtol=1e-5, atol=1e-6)
+        assert np.load(mean).shape == np.load(sampled).shape
+    result = CliRunner().invoke(_app(), [*_args(setup, tmp_path / "bad"), "--point-estimate", "median"])
+    assert result.exit_code != 0 and "--point-estimate:'median'" in _flat(result.output)
+    assert not (tmp_path / "bad").exists()

@@ -201,6 +201,23 @@ def test_every_solver_is_exact_on_a_straight_flow(solver: str, steps: int) -> No
     assert (out - x0).abs().max() < 1e-4
 
 
+@pytest.mark.parametrize("solver", SOLVER_NAMES)
+def test_first_estimate_is_the_clean_estimate_at_sigma_one(solver: str) -> None:
+    """return_first_estimate: x_1 − v̂(x_1, 1), the 1-step sample, whatever the steps and solver."""
+    gen = torch.Generator().manual_seed(4)
+    noise = torch.randn(3, 2, 5, generator=gen)
+    velocity = _gaussian_velocity(0.7, 0.5)
+    out, first = sample_flow(
+        velocity, noise, shift=ALPHA_1, num_steps=50, solver=solver, return_first_estimate=True
+    )
+    torch.testing.assert_close(first, noise - velocity(noise, torch.ones(3)))
+    torch.testing.assert_close(first, sample_flow(velocity, noise, shift=ALPHA_1, num_steps=1, solver=solver))
+    torch.testing.assert_close(out, sample_flow(velocity, noise, shift=ALPHA_1, num_steps=50, solver=solver))
+    # The exact velocity at σ = 1 points at the data mean: the estimate is E[x0], not a sample.
+    torch.testing.assert_close(first, torch.full_like(first, 0.7), atol=1e-5, rtol=0)
+    assert float(out.std()) > 0.2  # the samples spread (the data's std is 0.5)
+
+
 def _gaussian_velocity(mean: float, std: float):
     """The exact velocity of data ~ N(mean, std²) per coordinate (a curved flow)."""
 

@@ -66,6 +66,11 @@ def bundle(
         help="the Z3D models take the reprojected source depth where they agree with it within this "
         "relative tolerance (Z3DConfig.seen_tolerance)",
     ),
+    z3d_point_estimate: str | None = typer.Option(
+        None,
+        "--z3d-point-estimate",
+        help="the Z3D models' reported depth: samples | conditional_mean (Z3DConfig.point_estimate)",
+    ),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace a non-empty --out"),
 ) -> None:
     """Write a model bundle (see z3d.zoo): one backbone, the models, optionally demo scenes."""
@@ -74,7 +79,7 @@ def bundle(
     from z3d.utils.io import check_output_dir
     from z3d.zoo import write_bundle
 
-    options = {"fill": z3d_fill, "seen_tolerance": z3d_seen_tolerance}
+    options = {"fill": z3d_fill, "seen_tolerance": z3d_seen_tolerance, "point_estimate": z3d_point_estimate}
     options = {k: v for k, v in options.items() if v is not None}
     models = {
         k: v

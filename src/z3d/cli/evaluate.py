@@ -68,6 +68,12 @@ def run(
         help="ODE solver of Z3D and DD: euler | heun | unipc (heun: 2 evaluations per step)",
     ),
     samples: int = typer.Option(1, "--samples", min=1, help="samples averaged per target (Z3D, DD)"),
+    point_estimate: str | None = typer.Option(
+        None,
+        "--point-estimate",
+        help="Z3D's depth: samples (their mean) | conditional_mean (the denoiser's estimate at sigma = 1, "
+        "samples for the spread); default: the model's Z3DConfig.point_estimate",
+    ),
     max_per_scene: int | None = typer.Option(
         None, "--max-per-scene", min=1, help="first N sequences per scene and bucket"
     ),
@@ -125,12 +131,15 @@ def run(
             "samples": samples,
             "solver": solver,
         }
+        if point_estimate is not None:  # runs made before the option keep their identity
+            identity["point_estimate"] = point_estimate
         # Refuse another run's --out before any model is loaded (evaluate claims it for real).
         claim_run_dir(out, run_identity(config, methods=names, root=data, extra=identity),
                       overwrite=overwrite, check_only=True)  # fmt: skip
         built, backbone = build_methods(
-            sources, names=names, num_steps=num_steps, num_samples=samples, solver=solver
-        )
+            sources, names=names, num_steps=num_steps, num_samples=samples, solver=solver,
+            z3d_point_estimate=point_estimate,
+        )  # fmt: skip
     except (ValueError, FileNotFoundError, KeyError) as err:
         raise typer.BadParameter(str(err)) from None
     console = Console()

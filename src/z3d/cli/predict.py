@@ -117,6 +117,12 @@ def predict(
         "euler", "--solver", help="ODE solver: euler | heun | unipc (heun: 2 evaluations per step)"
     ),
     seed: int = typer.Option(0, "--seed", help="noise seed (target i's noise depends on it and i only)"),
+    point_estimate: str | None = typer.Option(
+        None,
+        "--point-estimate",
+        help="the depth written: samples (their mean) | conditional_mean (the denoiser's estimate at "
+        "sigma = 1; the samples give the uncertainty); default: the model's",
+    ),
     metric_scale: float | None = typer.Option(
         None, "--metric-scale", help="source 0's median depth in your units"
     ),
@@ -154,6 +160,14 @@ def predict(
     from z3d.utils.io import atomic_dir
 
     get_solver(solver)  # an unknown name fails before any model loads
+    from typing import get_args
+
+    from z3d.model import Z3DPointEstimate
+
+    if point_estimate is not None and point_estimate not in get_args(Z3DPointEstimate):
+        raise ValueError(
+            f"--point-estimate: {point_estimate!r} is not one of {', '.join(get_args(Z3DPointEstimate))}"
+        )
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     backbone = load_pretrained(backbone_dir, device="cpu")
     pipe = Z3DPipeline.from_pretrained(model_dir, device=device, mixed_precision=precision, backbone=backbone)  # type: ignore[arg-type]
@@ -175,6 +189,7 @@ def predict(
             target_names=target_set.names,
             progress=lambda done, total: bar.update(task, completed=done, total=total),
             fov_tolerance=None if math.isinf(fov_tolerance) else fov_tolerance,
+            point_estimate=point_estimate,
         )
     with atomic_dir(out) as tmp:
         rows = write_outputs(tmp, prediction, target_set, png_scale=png_scale)

@@ -194,11 +194,16 @@ def sample_flow(
     schedule: InferenceSchedule = "single_shift",
     solver: Solver = "euler",
     num_train_timesteps: int = 1000,
-) -> torch.Tensor:
+    return_first_estimate: bool = False,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """Integrate the flow ODE from pure noise (σ = 1) to σ = 0 with a diffusers solver.
 
     The only model call is ``velocity_fn``, :func:`solver_nfe` times, each at the σ the
     scheduler is at (the start of a step, or Heun's end-of-step corrector point).
+    Every solver's first evaluation is at σ = 1 on the noise itself, where the clean estimate
+    ``x̂0 = x_1 − v̂`` is the denoiser's conditional mean ``E[x0 | conditioning]`` (the flow
+    objective's minimiser there does not depend on ε); ``return_first_estimate`` returns it
+    beside the sample at no extra cost (one Euler step's sample is the same tensor).
 
     Args:
         velocity_fn: ``(x_σ, σ [B]) -> v̂``, a ``"flow_velocity"`` (``ε − x0``) prediction.
@@ -208,12 +213,13 @@ def sample_flow(
         schedule: the σ grid.
         solver: a name of :data:`SOLVERS`.
         num_train_timesteps: diffusers' training-grid size.
+        return_first_estimate: also return the clean estimate of the first evaluation.
 
     Returns:
-        The sample at σ = 0, float32.
+        The sample at σ = 0, float32; with ``return_first_estimate``, ``(sample, x̂0 at σ = 1)``.
 
     Shapes:
-        noise ``[B, ...]`` -> ``[B, ...]``.
+        noise ``[B, ...]`` -> ``[B, ...]`` (each of the pair).
     """
     scheduler = make_scheduler(
         shift=shift,
@@ -225,12 +231,15 @@ def sample_flow(
     )
     x = noise.float()  # the latent stays fp32 even when the denoiser runs in bf16
     batch = x.shape[0]
+    first_estimate = None
     for timestep in scheduler.timesteps:
         step_idx = scheduler.step_index or 0  # None before the first step
         sigma = scheduler.sigmas[step_idx].to(x.device).expand(batch)  # (B,)
         velocity = velocity_fn(x, sigma).float()
+        if first_estimate is None:
+            first_estimate = x - sigma.view(-1, *([1] * (x.ndim - 1))) * velocity  # σ = 1: x_1 − v̂
         x = scheduler.step(velocity, timestep, x, return_dict=False)[0]
-    return x
+    return (x, first_estimate) if return_first_estimate else x
 
 
 @torch.no_grad()
@@ -249,7 +258,8 @@ def sample_tokens(
     use_cache: bool = True,
     target_geometry: torch.Tensor | None = None,
     source_geometry: torch.Tensor | None = None,
-) -> torch.Tensor:
+    return_first_estimate: bool = False,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """Sample (standardised) target tokens conditioned on the sources and the target poses.
 
     α is recomputed from the tensor diffused here (#targets x P x C), unless the config
@@ -268,9 +278,11 @@ def sample_tokens(
         solver: a name of :data:`SOLVERS` (NFE: :func:`solver_nfe`).
         use_cache: project the cross-attention keys/values once instead of every step.
         target_geometry, source_geometry: per-token camera features (see :class:`DiT`).
+        return_first_estimate: also return the denoiser's conditional mean (its clean estimate
+            at σ = 1, :func:`sample_flow`).
 
     Returns:
-        The sampled target tokens, float32.
+        The sampled target tokens, float32; with ``return_first_estimate``, ``(sample, mean)``.
 
     Shapes:
         sources ``L x [B, S_src, P_src, C_tap]``, pose12 ``[B, S_tgt, 12]`` -> ``[B, S_tgt, P, C]``.
@@ -304,4 +316,5 @@ def sample_tokens(
         schedule=config.inference_schedule,
         solver=solver,
         num_train_timesteps=config.num_train_timesteps,
+        return_first_estimate=return_first_estimate,
     )

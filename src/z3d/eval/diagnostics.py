@@ -117,7 +117,15 @@ def _metric_scale(sample: Z3DSample) -> float:
     return float(source_depth_scale(sample.sources.depth[None], sample.sources.valid[None])[0])
 
 
-def _predict(pipeline: Z3DPipeline, sample: Z3DSample, *, seed: int, num_steps: int, num_samples: int = 1):
+def _predict(
+    pipeline: Z3DPipeline,
+    sample: Z3DSample,
+    *,
+    seed: int,
+    num_steps: int,
+    num_samples: int = 1,
+    point_estimate: str | None = None,
+):
     src, tgt = sample.sources, sample.targets
     scale = _metric_scale(sample)
     return pipeline(
@@ -125,6 +133,7 @@ def _predict(pipeline: Z3DPipeline, sample: Z3DSample, *, seed: int, num_steps: 
         source_cam_from_world=src.cam_from_world, metric_scale=scale,
         num_steps=num_steps, num_samples=num_samples, seed=seed,
         fov_tolerance=None,  # the dataset's own cameras are measured, never refused (as z3d eval)
+        point_estimate=point_estimate,
     )  # fmt: skip
 
 
@@ -203,12 +212,19 @@ def fit(pipeline: Z3DPipeline, train_samples, test_samples, config: DiagnosticsC
 
 
 def steps_sweep(pipeline: Z3DPipeline, samples, config: DiagnosticsConfig) -> list[dict[str, Any]]:
-    """AbsRel and gradient W1 against the number of Euler steps (the same noise for every count)."""
+    """AbsRel and gradient W1 against the number of Euler steps (the same noise for every count).
+
+    The samples are scored whatever the model's ``point_estimate`` (the sweep measures the sampler).
+    """
     table = []
     for steps in config.steps:
         rows = [
             _score(
-                _predict(pipeline, s, seed=sample_seed(config.seed, sid), num_steps=steps).depth, s, config
+                _predict(
+                    pipeline, s, seed=sample_seed(config.seed, sid), num_steps=steps, point_estimate="samples"
+                ).depth,
+                s,
+                config,
             )
             for sid, s in samples
         ]
@@ -228,7 +244,10 @@ def spearman(x: np.ndarray, y: np.ndarray) -> float:
 
 
 def uncertainty(pipeline: Z3DPipeline, samples, config: DiagnosticsConfig) -> dict[str, Any]:
-    """Spearman(std, |error|) over each target's valid pixels, averaged over targets."""
+    """Spearman(std, |error|) over each target's valid pixels, averaged over targets.
+
+    The error is the model's point estimate's (``Z3DConfig.point_estimate``); the std the samples'.
+    """
     rhos = []
     for sid, s in samples:
         pred = _predict(

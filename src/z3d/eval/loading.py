@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import get_args
 
 from torch import nn
 
@@ -35,6 +36,7 @@ from z3d.eval.methods import (
     ReprojectionMethod,
     Z3DMethod,
 )
+from z3d.model import Z3DPointEstimate
 
 __all__ = ["MethodSources", "build_methods", "checkpoint_identity", "method_sources"]
 
@@ -96,13 +98,15 @@ def build_methods(
     solver: str = "euler",
     z3d_steps: int | None = None,
     z3d_solver: str | None = None,
+    z3d_point_estimate: str | None = None,
 ) -> tuple[list[EvalMethod], nn.Module]:
     """Load the requested methods (sharing one backbone); returns them and the backbone.
 
     ``num_samples`` are averaged per target by Z3D and DD; ``z3d_samples`` overrides Z3D's
     (the demo draws several for its uncertainty map and one for DD). Z3D and DD sample with
     ``num_steps`` steps of ``solver`` (:data:`z3d.diffusion.sampling.SOLVERS`);
-    ``z3d_steps`` / ``z3d_solver`` override Z3D's (the demo's few-step Z3D beside a 50-step DD).
+    ``z3d_steps`` / ``z3d_solver`` override Z3D's (the demo's few-step Z3D beside a 50-step DD);
+    ``z3d_point_estimate`` overrides the model's ``Z3DConfig.point_estimate``.
 
     Raises:
         ValueError: an unknown method name, or a requested method whose model is missing.
@@ -114,6 +118,9 @@ def build_methods(
 
     for name in (solver, z3d_solver or solver):
         get_solver(name)  # an unknown solver fails before any model is loaded
+    if z3d_point_estimate is not None and z3d_point_estimate not in get_args(Z3DPointEstimate):
+        known_estimates = ", ".join(get_args(Z3DPointEstimate))
+        raise ValueError(f"point_estimate: unknown {z3d_point_estimate!r} (known: {known_estimates})")
     known = METHOD_NAMES + OPTIONAL_METHOD_NAMES
     unknown = [n for n in names if n not in known]
     if unknown:
@@ -133,8 +140,12 @@ def build_methods(
             z3d_n = num_samples if z3d_samples is None else z3d_samples
             methods.append(
                 Z3DMethod(
-                    pipeline, num_steps=z3d_steps or num_steps, num_samples=z3d_n, solver=z3d_solver or solver
-                )
+                    pipeline,
+                    num_steps=z3d_steps or num_steps,
+                    num_samples=z3d_n,
+                    solver=z3d_solver or solver,
+                    point_estimate=z3d_point_estimate,
+                )  # fmt: skip
             )
         elif name == DD:
             model = load_depth_diffusion(sources.dd, backbone=backbone, device=device)

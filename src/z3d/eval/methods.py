@@ -136,15 +136,25 @@ def joint_3dfm_depth(
 
 
 class Z3DMethod:
-    """Z3D through :class:`~z3d.pipeline.Z3DPipeline` (``num_samples`` averaged)."""
+    """Z3D through :class:`~z3d.pipeline.Z3DPipeline` (``num_samples`` averaged).
+
+    ``point_estimate`` overrides the model's ``Z3DConfig.point_estimate`` (None: the model's).
+    """
 
     name, is_oracle = Z3D, False
 
     def __init__(
-        self, pipeline: Z3DPipeline, *, num_steps: int = 50, num_samples: int = 1, solver: Solver = "euler"
+        self,
+        pipeline: Z3DPipeline,
+        *,
+        num_steps: int = 50,
+        num_samples: int = 1,
+        solver: Solver = "euler",
+        point_estimate: str | None = None,
     ) -> None:
         self.pipeline, self.num_steps, self.num_samples = pipeline, num_steps, num_samples
         self.solver = get_solver(solver).name
+        self.point_estimate = point_estimate
 
     def predict(self, sample: Z3DSample, *, scale: float, seed: int) -> MethodOutput:
         src, tgt = sample.sources, sample.targets
@@ -160,6 +170,7 @@ class Z3DMethod:
             solver=self.solver,
             # Scoring measures the model on the dataset's own cameras; it never refuses a sample.
             fov_tolerance=None,
+            point_estimate=self.point_estimate,
         )
         samples = pred.depth_samples if self.num_samples > 1 else None
         return MethodOutput(depth=pred.depth, samples=samples)
