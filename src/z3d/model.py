@@ -56,6 +56,14 @@ assert set(get_args(Z3DFill)) == {*FILL_MODES, "rendered"}
 Z3DPointEstimate = Literal["samples", "conditional_mean"]
 
 
+def check_point_estimate(value: str, *, field: str = "point_estimate") -> Z3DPointEstimate:
+    """``value`` if it names a :data:`Z3DPointEstimate`, else a ``ValueError`` naming ``field``."""
+    known = get_args(Z3DPointEstimate)
+    if value not in known:
+        raise ValueError(f"{field}: unknown {value!r} (known: {', '.join(known)})")
+    return value  # type: ignore[return-value]
+
+
 @dataclass(frozen=True, kw_only=True)
 class Z3DConfig:
     """The Z3D model (the backbone's own config travels with the backbone's weights).
@@ -91,11 +99,7 @@ class Z3DConfig:
             raise ValueError(
                 f"Z3DConfig.seen_tolerance: expected None or a number > 0, got {self.seen_tolerance!r}"
             )
-        if self.point_estimate not in get_args(Z3DPointEstimate):
-            raise ValueError(
-                f"Z3DConfig.point_estimate: expected one of {get_args(Z3DPointEstimate)}, "
-                f"got {self.point_estimate!r}"
-            )
+        check_point_estimate(self.point_estimate, field="Z3DConfig.point_estimate")
         if self.fill == "rendered" and self.dit.camera_conditioning != "rays_render":
             raise ValueError(
                 f"Z3DConfig.fill 'rendered' needs dit.camera_conditioning 'rays_render' "

@@ -30,7 +30,7 @@ from collections.abc import Callable, Sequence
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import Any, Literal
 
 import torch
 from PIL import Image
@@ -52,6 +52,7 @@ from z3d.model import (
     Z3DConfig,
     Z3DModel,
     Z3DPointEstimate,
+    check_point_estimate,
     keep_seen_depth,
     relative_pose12,
     render_target_taps,
@@ -574,11 +575,9 @@ class Z3DPipeline:
             targets_cam_from_world, targets_K, source_cam_from_world, source_depth, metric_scale,
             num_steps=num_steps, num_samples=num_samples, solver=solver,
         )  # fmt: skip
-        point_estimate = self.model.config.point_estimate if point_estimate is None else point_estimate
-        if point_estimate not in get_args(Z3DPointEstimate):
-            raise ValueError(
-                f"point_estimate: unknown {point_estimate!r} (known: {', '.join(get_args(Z3DPointEstimate))})"
-            )
+        point_estimate = check_point_estimate(
+            self.model.config.point_estimate if point_estimate is None else point_estimate
+        )
         src_images, orig_size = self._load_images(images)
         num_src = src_images.shape[0]
         if num_src > self.model.config.dit.max_views:
@@ -675,6 +674,14 @@ class Z3DPipeline:
         src_geo = None if src_geo is None else src_geo.to(device).expand(num_samples, *src_geo.shape[1:])
         group, depth_chunks, conf_chunks, mean_chunks = self.target_group_size, [], [], []
         with_mean = point_estimate == "conditional_mean"
+
+        def decode(tokens: torch.Tensor, rendered_taps: list[torch.Tensor] | None):
+            """Standardised tokens ``[N, s, P, C]`` -> the frozen head's depth and confidence."""
+            return model.decode(
+                model.standardizer.denormalize(tokens.float()), grid=grid, sources=reps,
+                rendered_taps=rendered_taps,
+            )  # fmt: skip
+
         for start in range(0, S_tgt, group):
             stop = min(start + group, S_tgt)
             noise = torch.randn(stop - start, num_samples, P, C, generator=gen).transpose(
@@ -699,22 +706,18 @@ class Z3DPipeline:
                     return_first_estimate=with_mean,
                 )
             x0, x0_mean = sampled if with_mean else (sampled, None)  # [N, s, P, C] each
+            rendered_chunk = None if rendered is None else [t[:, start:stop] for t in rendered]
             with timed("z3d/dpt_decode"):
-                rendered_chunk = None if rendered is None else [t[:, start:stop] for t in rendered]
-                for tokens_std, out in ((x0, depth_chunks), (x0_mean, mean_chunks)):
-                    if tokens_std is None:
-                        continue
-                    decoded = model.decode(
-                        model.standardizer.denormalize(tokens_std.float()), grid=grid, sources=reps,
-                        rendered_taps=rendered_chunk,
-                    )  # fmt: skip
-                    out.append(decoded.depth.float().cpu() * scale)  # [N, s, H, W]
-                    if out is depth_chunks:
-                        conf_chunks.append(decoded.conf.float().cpu())
+                decoded = decode(x0, rendered_chunk)
+                depth_chunks.append(decoded.depth.float().cpu() * scale)  # [N, s, H, W]
+                conf_chunks.append(decoded.conf.float().cpu())
+                if with_mean:
+                    mean_chunks.append(decode(x0_mean, rendered_chunk).depth.float().cpu() * scale)
+            finite = torch.isfinite(depth_chunks[-1]).flatten(2).all(dim=2).all(dim=0)  # [s]
+            if with_mean:
+                finite &= torch.isfinite(mean_chunks[-1]).flatten(2).all(dim=2).all(dim=0)
             for offset in range(stop - start):
-                if not all(
-                    bool(torch.isfinite(c[-1][:, offset]).all()) for c in (depth_chunks, mean_chunks) if c
-                ):
+                if not bool(finite[offset]):
                     raise ValueError(
                         f"{names[start + offset]}: the model produced non-finite depth for this target "
                         "(check its pose and intrinsics)"
@@ -728,10 +731,13 @@ class Z3DPipeline:
             src_depth_3dfm / median_3dfm, cameras["K_src"], cameras["cam_from_world_src"], cameras["K_tgt"],
             cameras["cam_from_world_tgt"], translation_scale=1.0 / pose_scale,
         )[0] * float(pose_scale[0])  # fmt: skip  # [S_tgt, H, W], the caller's units
-        means = torch.cat(mean_chunks, dim=1) if with_mean else samples  # [N, S_tgt, H, W]
-        if model.config.seen_tolerance is not None:
-            samples = keep_seen_depth(samples, reprojected, model.config.seen_tolerance)
-            means = keep_seen_depth(means, reprojected, model.config.seen_tolerance) if with_mean else samples
+        tolerance = model.config.seen_tolerance
+
+        def snap(depth: torch.Tensor) -> torch.Tensor:  # [N, S_tgt, H, W]
+            return depth if tolerance is None else keep_seen_depth(depth, reprojected, tolerance)
+
+        samples = snap(samples)
+        means = snap(torch.cat(mean_chunks, dim=1)) if with_mean else samples  # [N, S_tgt, H, W]
         return Z3DPrediction(
             depth=means.mean(dim=0),
             depth_std=samples.std(dim=0, correction=0) if num_samples > 1 else None,

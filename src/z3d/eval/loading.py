@@ -14,7 +14,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import get_args
 
 from torch import nn
 
@@ -36,7 +35,7 @@ from z3d.eval.methods import (
     ReprojectionMethod,
     Z3DMethod,
 )
-from z3d.model import Z3DPointEstimate
+from z3d.model import check_point_estimate
 
 __all__ = ["MethodSources", "build_methods", "checkpoint_identity", "method_sources"]
 
@@ -118,9 +117,8 @@ def build_methods(
 
     for name in (solver, z3d_solver or solver):
         get_solver(name)  # an unknown solver fails before any model is loaded
-    if z3d_point_estimate is not None and z3d_point_estimate not in get_args(Z3DPointEstimate):
-        known_estimates = ", ".join(get_args(Z3DPointEstimate))
-        raise ValueError(f"point_estimate: unknown {z3d_point_estimate!r} (known: {known_estimates})")
+    if z3d_point_estimate is not None:
+        check_point_estimate(z3d_point_estimate)  # before any model is loaded
     known = METHOD_NAMES + OPTIONAL_METHOD_NAMES
     unknown = [n for n in names if n not in known]
     if unknown:
