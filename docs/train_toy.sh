@@ -29,7 +29,8 @@
 # MSE: z3d_render_x0_s1; at five times the learning rate: z3d_render_lr1e3_s1; with the training
 # sigmas drawn nearer 1: z3d_render_lm1_s1; with a share of them at exactly 1: half,
 # z3d_render_one50_s1 (its stage 2: z3d_render_one50_s2; 1200 steps: z3d_render_one50_1200_s1, its stage 2:
-# z3d_render_one50_1200_s2),
+# z3d_render_one50_1200_s2; continued to 2400: z3d_render_one50_c2400_s1, z3d_render_one50_c2400_s2;
+# three quarters: z3d_render_one75_1200_s1, z3d_render_one75_1200_s2),
 # all (a regressor of the conditional mean), z3d_render_one100_s1 (1200 steps:
 # z3d_render_one100_1200_s1; on 600 rooms: world_600 features_1to1_600_6400_render
 # z3d_render_one100_600_s1) (THREADS=2 where one runs alone).
@@ -406,6 +407,13 @@ render_arm() {
     --set train.seed=0 --set train.steps="$steps" --set train.val_every=0 --set train.ckpt_every="$every" \
     --set train.ema_decay=0.99 "$@" "${RENDER[@]}"
 }
+render_s2() { # NAME FRACTION: stage 2 of $R/NAME_s1 (600 steps, 2->4) with the same share at sigma = 1
+  local name=$1 fraction=$2
+  train "$R/${name}_s2" z3d train z3d --config toy --stage 2 --backbone "$BB" --data "$D" \
+    --features "$C/toy_2to4_train_1600_render" --init "$R/${name}_s1/model" --out "$R/${name}_s2" \
+    --threads "${THREADS:-1}" --set train.seed=0 --set train.steps=600 --set train.ckpt_every=100 \
+    --set model.flow.train_sigma_one_fraction="$fraction" "${RENDER[@]}"
+}
 # 8 DiT blocks instead of 4; the clean-token MSE instead of the velocity MSE (every sigma alike).
 step_z3d_render_depth8_s1() { render_arm render_depth8_s1 400 100 --set model.dit.depth=8; }
 step_z3d_render_x0_s1() { render_arm render_x0_s1 400 100 --set flow_loss_weighting=x0; }
@@ -425,19 +433,22 @@ step_z3d_render_one50_1200_s1() {
   render_arm render_one50_1200_s1 1200 300 --set train.keep_checkpoints=4 \
     --set model.flow.train_sigma_one_fraction=0.5
 }
-step_z3d_render_one50_s2() {
-  train "$R/render_one50_s2" z3d train z3d --config toy --stage 2 --backbone "$BB" --data "$D" \
-    --features "$C/toy_2to4_train_1600_render" --init "$R/render_one50_s1/model" --out "$R/render_one50_s2" \
-    --threads "${THREADS:-1}" --set train.seed=0 --set train.steps=600 --set train.ckpt_every=100 \
-    --set model.flow.train_sigma_one_fraction=0.5 "${RENDER[@]}"
-}
+step_z3d_render_one50_s2() { render_s2 render_one50 0.5; }
 # Its stage 2 from the 1200-step stage 1 (the same share at sigma = 1).
-step_z3d_render_one50_1200_s2() {
-  train "$R/render_one50_1200_s2" z3d train z3d --config toy --stage 2 --backbone "$BB" --data "$D" \
-    --features "$C/toy_2to4_train_1600_render" --init "$R/render_one50_1200_s1/model" \
-    --out "$R/render_one50_1200_s2" --threads "${THREADS:-1}" --set train.seed=0 --set train.steps=600 \
-    --set train.ckpt_every=100 --set model.flow.train_sigma_one_fraction=0.5 "${RENDER[@]}"
+step_z3d_render_one50_1200_s2() { render_s2 render_one50_1200 0.5; }
+# Three quarters of the samples at sigma = 1 for 1200 steps, and its stage 2.
+step_z3d_render_one75_1200_s1() {
+  render_arm render_one75_1200_s1 1200 300 --set train.keep_checkpoints=4 \
+    --set model.flow.train_sigma_one_fraction=0.75
 }
+step_z3d_render_one75_1200_s2() { render_s2 render_one75_1200 0.75; }
+# The 1200-step stage 1 continued for 1200 more steps (a second warm-up and decay, another data
+# order), 2400 in all, and its stage 2 (the same share at sigma = 1).
+step_z3d_render_one50_c2400_s1() {
+  render_arm render_one50_c2400_s1 1200 300 --init "$R/render_one50_1200_s1/model" --set train.seed=1 \
+    --set train.keep_checkpoints=4 --set model.flow.train_sigma_one_fraction=0.5
+}
+step_z3d_render_one50_c2400_s2() { render_s2 render_one50_c2400 0.5; }
 # The regressor on 600 rooms, each of 6400 samples seen once (world_600 first).
 step_features_1to1_600_6400_render() {
   [[ -f $C/toy_1to1_train_600_6400_render/index.json ]] && { echo "skip cache 1to1 600 6400 render (finished)"; return; }

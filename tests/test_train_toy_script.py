@@ -160,3 +160,19 @@ def test_validation_rooms_regularisation_arms_and_ray_dd(env: dict[str, str], tm
     Path(env["Z3D_CALLS"]).unlink()
     result, calls = _run(env, "world_val")  # rendered once
     assert result.returncode == 0 and calls == []
+
+
+def test_continued_and_three_quarter_runs_chain_their_stages(env: dict[str, str]) -> None:
+    """The continuation starts from the 1200-step stage 1 with another data order; each stage 2 from its stage 1."""
+    steps = ("z3d_render_one50_c2400_s1", "z3d_render_one50_c2400_s2")
+    result, calls = _run(env, *steps, "z3d_render_one75_1200_s1", "z3d_render_one75_1200_s2")
+    assert result.returncode == 0, result.stderr
+    c1, c2, q1, q2 = calls
+    assert "--stage 1" in c1 and f"--init {env['R']}/render_one50_1200_s1/model" in c1
+    assert "train.steps=1200" in c1
+    assert c1.index("train.seed=1") > c1.index("train.seed=0")  # the later --set wins
+    assert "--stage 2" in c2 and f"--init {env['R']}/render_one50_c2400_s1/model" in c2
+    assert all("train_sigma_one_fraction=0.5" in c for c in (c1, c2))
+    assert "--stage 1" in q1 and "--init" not in q1 and "train.steps=1200" in q1
+    assert "--stage 2" in q2 and f"--init {env['R']}/render_one75_1200_s1/model" in q2
+    assert all("train_sigma_one_fraction=0.75" in c and "camera_conditioning=rays_render" in c for c in (q1, q2))

@@ -19,6 +19,7 @@ from z3d.eval.diagnostics import (
     identity_sample,
     run_diagnostics,
     spearman,
+    view_errors,
 )
 from z3d.eval.runner import EvalConfig, iter_samples
 
@@ -28,6 +29,20 @@ from test_pipeline import tiny_pipeline  # noqa: E402
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 SMALL = dict(samples=2, steps=(1, 2), num_steps=2, uncertainty_samples=2, train_split="test")
+
+
+def test_view_errors_skip_views_with_under_three_valid_pixels():
+    from types import SimpleNamespace
+
+    gt = torch.full((2, 2, 2), 2.0)  # [S_tgt, H, W]
+    valid = torch.tensor([[[True, True], [True, True]], [[True, True], [False, False]]])
+    depth = torch.tensor([[[1.0, 2.5], [float("nan"), 9.0]], [[2.0, 2.0], [2.0, 2.0]]])
+    sample = SimpleNamespace(targets=SimpleNamespace(depth=gt, valid=valid))
+    out = list(view_errors(sample, SimpleNamespace(depth=depth)))
+    assert [v for v, _, _ in out] == [0]  # view 1 has 2 valid pixels
+    _, mask, err = out[0]
+    assert mask.tolist() == [[True, True], [False, True]]  # the non-finite prediction is dropped
+    assert np.allclose(err, [1.0, 0.5, 7.0])
 
 
 def test_identity_sample_targets_source_zero(eval_world):

@@ -22,7 +22,7 @@ per-view alignment as in the tables), so the numbers compare with ``z3d eval``'s
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -243,25 +243,43 @@ def spearman(x: np.ndarray, y: np.ndarray) -> float:
     return float(spearmanr(x, y).statistic)
 
 
+def _uncertainty_predictions(pipeline: Z3DPipeline, samples, config: DiagnosticsConfig):
+    """``(sample, prediction)`` with ``config.uncertainty_samples`` samples each, as the uncertainty row draws them."""
+    for sid, s in samples:
+        pred = _predict(
+            pipeline, s, seed=sample_seed(config.seed, sid), num_steps=config.num_steps,
+            num_samples=config.uncertainty_samples,
+        )  # fmt: skip
+        yield s, pred
+
+
+def uncertainty_inputs(pipeline: Z3DPipeline, root, config: DiagnosticsConfig):
+    """The uncertainty row's ``(sample, prediction)`` pairs on ``config.split`` of ``root``, for analyses."""
+    yield from _uncertainty_predictions(pipeline, _samples(root, config, config.split), config)
+
+
+def view_errors(sample: Z3DSample, pred) -> Iterator[tuple[int, torch.Tensor, np.ndarray]]:
+    """``(view, valid, |error|)`` of each target view with 3 or more valid pixels.
+
+    Shapes:
+        valid [H, W] (GT-valid and finite predicted depth); |error| [valid pixels], in the GT's units.
+    """
+    tgt = sample.targets
+    for v in range(tgt.depth.shape[0]):
+        valid = tgt.valid[v] & torch.isfinite(pred.depth[v])
+        if int(valid.sum()) >= 3:
+            yield v, valid, (pred.depth[v] - tgt.depth[v]).abs()[valid].numpy()
+
+
 def uncertainty(pipeline: Z3DPipeline, samples, config: DiagnosticsConfig) -> dict[str, Any]:
     """Spearman(std, |error|) over each target's valid pixels, averaged over targets.
 
     The error is the model's point estimate's (``Z3DConfig.point_estimate``); the std the samples'.
     """
     rhos = []
-    for sid, s in samples:
-        pred = _predict(
-            pipeline, s, seed=sample_seed(config.seed, sid), num_steps=config.num_steps,
-            num_samples=config.uncertainty_samples,
-        )  # fmt: skip
-        tgt = s.targets
-        for v in range(tgt.depth.shape[0]):
-            valid = tgt.valid[v] & torch.isfinite(pred.depth[v])
-            if int(valid.sum()) < 3:
-                continue
-            err = (pred.depth[v] - tgt.depth[v]).abs()[valid].numpy()
-            std = pred.depth_std[v][valid].numpy()
-            rho = spearman(std, err)
+    for s, pred in _uncertainty_predictions(pipeline, samples, config):
+        for v, valid, err in view_errors(s, pred):
+            rho = spearman(pred.depth_std[v][valid].numpy(), err)
             if np.isfinite(rho):
                 rhos.append(rho)
     return {"spearman_std_error": float(np.mean(rhos)) if rhos else None, "targets": len(rhos)}

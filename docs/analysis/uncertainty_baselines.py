@@ -1,0 +1,63 @@
+"""How much Z3D's per-pixel spread says about its error, beside trivial per-pixel predictors (docs/models.md, T5).
+
+    python3 docs/analysis/uncertainty_baselines.py --data data/toy112 --split test \
+        [--checkpoint toy] [--samples 20] [--uncertainty-samples 16]
+
+The samples and the measurement of `z3d analyze z3d`'s uncertainty row (the first `--samples`
+1->1 samples of the split, one per scene and bucket, 50 Euler steps, seed 0, the |error| of the
+model's point estimate against the GT depth over each target's valid pixels): Spearman's rank
+correlation of that |error| with each predictor, averaged over the targets. The predictors: the
+std of the `--uncertainty-samples` samples (the shipped uncertainty); that std relative to the
+depth; the depth itself; the pixels no source sees (`target_pixels_seen`, from the GT); the pixels
+no source point of the 3DFM's depth landed on (the pipeline's `reprojected_depth`). Prints one
+JSON line: predictor -> [mean Spearman, targets].
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import torch
+
+from z3d.eval.diagnostics import DiagnosticsConfig, spearman, uncertainty_inputs, view_errors
+from z3d.eval.runner import target_pixels_seen
+from z3d.pipeline import Z3DPipeline
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", required=True)
+    parser.add_argument("--split", default="test")
+    parser.add_argument("--checkpoint", default="toy")
+    parser.add_argument("--samples", type=int, default=20)
+    parser.add_argument("--uncertainty-samples", type=int, default=16)
+    args = parser.parse_args()
+    torch.set_num_threads(2)
+    pipeline = Z3DPipeline.from_pretrained(args.checkpoint)
+    config = DiagnosticsConfig(
+        split=args.split, samples=args.samples, uncertainty_samples=args.uncertainty_samples
+    )
+    rhos: dict[str, list[float]] = {}
+    for sample, pred in uncertainty_inputs(pipeline, args.data, config):
+        seen = target_pixels_seen(sample)  # [S_tgt, H, W]
+        for v, valid, err in view_errors(sample, pred):
+            std, depth = pred.depth_std[v][valid].numpy(), pred.depth[v][valid].numpy()
+            landed = torch.isfinite(pred.reprojected_depth[v]) & (pred.reprojected_depth[v] > 0)
+            predictors = {
+                "std": std,
+                "std / depth": std / depth,
+                "depth": depth,
+                "unseen": (~seen[v])[valid].numpy().astype(np.float64),
+                "no source point": (~landed)[valid].numpy().astype(np.float64),
+            }
+            for name, x in predictors.items():
+                rho = spearman(x, err)
+                if np.isfinite(rho):
+                    rhos.setdefault(name, []).append(rho)
+    print(json.dumps({k: [round(float(np.mean(v)), 3), len(v)] for k, v in rhos.items()}))
+
+
+if __name__ == "__main__":
+    main()
