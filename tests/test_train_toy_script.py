@@ -175,4 +175,6 @@ def test_continued_and_three_quarter_runs_chain_their_stages(env: dict[str, str]
     assert all("train_sigma_one_fraction=0.5" in c for c in (c1, c2))
     assert "--stage 1" in q1 and "--init" not in q1 and "train.steps=1200" in q1
     assert "--stage 2" in q2 and f"--init {env['R']}/render_one75_1200_s1/model" in q2
-    assert all("train_sigma_one_fraction=0.75" in c and "camera_conditioning=rays_render" in c for c in (q1, q2))
+    assert all(
+        "train_sigma_one_fraction=0.75" in c and "camera_conditioning=rays_render" in c for c in (q1, q2)
+    )
