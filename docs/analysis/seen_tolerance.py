@@ -3,7 +3,8 @@
     python3 docs/analysis/seen_tolerance.py --data data/toy112_val --split test --protocol 1to1 --out data/evals/sf/val_1to1
 
 Runs the checkpoint's Z3D once per sample (50 Euler steps, the evaluation's per-sample seed) and
-scores its samples as they are, snapped to the reprojected source depth at each tolerance
+scores its point estimate (`Z3DConfig.point_estimate`: the samples' mean, or the conditional mean)
+as it is, snapped to the reprojected source depth at each tolerance
 (`z3d.model.keep_seen_depth`), and as the composite (every landed pixel), beside the
 reprojection baseline, through `z3d.eval.runner.evaluate` (a `samples.jsonl` that
 `z3d eval compare` reads; rerunning resumes).
@@ -35,6 +36,7 @@ def main() -> None:
     (z3d, repro), _ = build_methods(
         method_sources(args.checkpoint, protocol=args.protocol), names=("Z3D", "Reprojection")
     )
+    conditional_mean = z3d.pipeline.model.config.point_estimate == "conditional_mean"  # one sample: its mean
     last: dict = {}
 
     def predict(sample, scale: float, seed: int):
@@ -62,10 +64,10 @@ def main() -> None:
 
         def predict(self, sample, *, scale: float, seed: int) -> MethodOutput:
             pred = predict(sample, scale, seed)
-            samples = pred.depth_samples
+            depth = pred.depth[None] if conditional_mean else pred.depth_samples  # [N, S_tgt, H, W]
             if self.tolerance is not None:
-                samples = keep_seen_depth(samples, pred.reprojected_depth, self.tolerance)
-            return MethodOutput(depth=samples.mean(0), observed=pred.reprojected_depth > 0)
+                depth = keep_seen_depth(depth, pred.reprojected_depth, self.tolerance)
+            return MethodOutput(depth=depth.mean(0), observed=pred.reprojected_depth > 0)
 
     methods = [Snapped("Z3D", None), *(Snapped(f"Z3D snap {t}", t) for t in TOLERANCES)]
     methods += [Snapped("Z3D composite", 1e9), repro]
