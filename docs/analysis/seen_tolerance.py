@@ -36,7 +36,6 @@ def main() -> None:
     (z3d, repro), _ = build_methods(
         method_sources(args.checkpoint, protocol=args.protocol), names=("Z3D", "Reprojection")
     )
-    conditional_mean = z3d.pipeline.model.config.point_estimate == "conditional_mean"  # one sample: its mean
     last: dict = {}
 
     def predict(sample, scale: float, seed: int):
@@ -64,7 +63,7 @@ def main() -> None:
 
         def predict(self, sample, *, scale: float, seed: int) -> MethodOutput:
             pred = predict(sample, scale, seed)
-            depth = pred.depth[None] if conditional_mean else pred.depth_samples  # [N, S_tgt, H, W]
+            depth = pred.depth[None]  # [1, S_tgt, H, W]: one sample drawn, so the point estimate either way
             if self.tolerance is not None:
                 depth = keep_seen_depth(depth, pred.reprojected_depth, self.tolerance)
             return MethodOutput(depth=depth.mean(0), observed=pred.reprojected_depth > 0)

@@ -44,7 +44,7 @@ def main() -> None:
         seen = target_pixels_seen(sample)  # [S_tgt, H, W]
         for v, valid, err in view_errors(sample, pred):
             std, depth = pred.depth_std[v][valid].numpy(), pred.depth[v][valid].numpy()
-            landed = torch.isfinite(pred.reprojected_depth[v]) & (pred.reprojected_depth[v] > 0)
+            landed = pred.reprojected_depth[v] > 0  # 0 where no source point landed
             predictors = {
                 "std": std,
                 "std / depth": std / depth,
