@@ -30,7 +30,9 @@
 # sigmas drawn nearer 1: z3d_render_lm1_s1; with a share of them at exactly 1: half,
 # z3d_render_one50_s1 (its stage 2: z3d_render_one50_s2; 1200 steps: z3d_render_one50_1200_s1, its stage 2:
 # z3d_render_one50_1200_s2; continued to 2400: z3d_render_one50_c2400_s1, z3d_render_one50_c2400_s2;
-# three quarters: z3d_render_one75_1200_s1, z3d_render_one75_1200_s2),
+# three quarters: z3d_render_one75_1200_s1, z3d_render_one75_1200_s2; the depth L1 free of a per-view
+# scale: z3d_render_one50_si_1200_s1, z3d_render_one50_si_1200_s2; of a scale and shift:
+# z3d_render_one50_ssi_1200_s1, z3d_render_one50_ssi_1200_s2),
 # all (a regressor of the conditional mean), z3d_render_one100_s1 (1200 steps:
 # z3d_render_one100_1200_s1; on 600 rooms: world_600 features_1to1_600_6400_render
 # z3d_render_one100_600_s1) (THREADS=2 where one runs alone).
@@ -407,12 +409,13 @@ render_arm() {
     --set train.seed=0 --set train.steps="$steps" --set train.val_every=0 --set train.ckpt_every="$every" \
     --set train.ema_decay=0.99 "$@" "${RENDER[@]}"
 }
-render_s2() { # NAME FRACTION: stage 2 of $R/NAME_s1 (600 steps, 2->4) with the same share at sigma = 1
+render_s2() { # NAME FRACTION [--set ...]: stage 2 of $R/NAME_s1 (600 steps, 2->4), the same share at sigma = 1
   local name=$1 fraction=$2
+  shift 2
   train "$R/${name}_s2" z3d train z3d --config toy --stage 2 --backbone "$BB" --data "$D" \
     --features "$C/toy_2to4_train_1600_render" --init "$R/${name}_s1/model" --out "$R/${name}_s2" \
     --threads "${THREADS:-1}" --set train.seed=0 --set train.steps=600 --set train.ckpt_every=100 \
-    --set model.flow.train_sigma_one_fraction="$fraction" "${RENDER[@]}"
+    --set model.flow.train_sigma_one_fraction="$fraction" "$@" "${RENDER[@]}"
 }
 # 8 DiT blocks instead of 4; the clean-token MSE instead of the velocity MSE (every sigma alike).
 step_z3d_render_depth8_s1() { render_arm render_depth8_s1 400 100 --set model.dit.depth=8; }
@@ -449,6 +452,20 @@ step_z3d_render_one50_c2400_s1() {
     --set train.keep_checkpoints=4 --set model.flow.train_sigma_one_fraction=0.5
 }
 step_z3d_render_one50_c2400_s2() { render_s2 render_one50_c2400 0.5; }
+# The shipped recipe with the decoded-depth L1 free of a per-view scale (each view's log-depth
+# residual less its median), and its stage 2 (the same loss).
+step_z3d_render_one50_si_1200_s1() {
+  render_arm render_one50_si_1200_s1 1200 300 --set train.keep_checkpoints=4 \
+    --set model.flow.train_sigma_one_fraction=0.5 --set depth_loss_invariance=scale
+}
+step_z3d_render_one50_si_1200_s2() { render_s2 render_one50_si_1200 0.5 --set depth_loss_invariance=scale; }
+# The same with the L1 free of a per-view scale and shift (the relative error after each view's
+# least-squares alignment, as the evaluation aligns), and its stage 2.
+step_z3d_render_one50_ssi_1200_s1() {
+  render_arm render_one50_ssi_1200_s1 1200 300 --set train.keep_checkpoints=4 \
+    --set model.flow.train_sigma_one_fraction=0.5 --set depth_loss_invariance=affine
+}
+step_z3d_render_one50_ssi_1200_s2() { render_s2 render_one50_ssi_1200 0.5 --set depth_loss_invariance=affine; }
 # The regressor on 600 rooms, each of 6400 samples seen once (world_600 first).
 step_features_1to1_600_6400_render() {
   [[ -f $C/toy_1to1_train_600_6400_render/index.json ]] && { echo "skip cache 1to1 600 6400 render (finished)"; return; }

@@ -418,3 +418,36 @@ def test_conditional_mean_is_the_first_steps_estimate_with_the_samples_spread(pi
         pipe(image_paths[:1], num_steps=1, point_estimate="median", **kw)
     with pytest.raises(ValueError, match="point_estimate"):
         Z3DConfig(backbone_arch="vggt_toy", dit=dit_tiny(64, depth=1, num_heads=2), point_estimate="median")
+
+
+@pytest.mark.parametrize("point_estimate", ["samples", "conditional_mean"])
+def test_mirror_average_is_the_mirrored_worlds_estimate_flipped_back_and_averaged(point_estimate) -> None:
+    """mirror_average: depth = (call + flipped call on flipped images and mirrored cameras) / 2."""
+    import dataclasses
+
+    from z3d.geometry.cameras import mirror_cam_from_world, mirror_intrinsics
+
+    pipe = tiny_pipeline(3, camera_conditioning="rays_render")
+    images = torch.rand(1, 3, 56, 56, generator=torch.Generator().manual_seed(1))  # at the backbone's size
+    cams, K = _cameras(3), _K(2, W=56, H=56)
+    kw = dict(num_steps=3, num_samples=2, seed=4, metric_scale=2.0, point_estimate=point_estimate)
+    plain = pipe(images, targets_cam_from_world=cams[1:], targets_K=K, source_cam_from_world=cams[:1], **kw)
+    # The mirrored pass of the conditional mean is one sample of one step: its first estimate.
+    mirror_kw = {**kw, "num_steps": 1, "num_samples": 1} if point_estimate == "conditional_mean" else kw
+    mirrored = pipe(
+        images.flip(-1), targets_cam_from_world=mirror_cam_from_world(cams[1:]),
+        targets_K=mirror_intrinsics(K, 56), source_cam_from_world=mirror_cam_from_world(cams[:1]), **mirror_kw,
+    )  # fmt: skip
+    # The random model is not mirror-symmetric, so the average is a third map.
+    assert not torch.allclose(mirrored.depth.flip(-1), plain.depth)
+    config = pipe.model.config
+    try:
+        pipe.model.config = dataclasses.replace(config, mirror_average=True)
+        both = pipe(images, targets_cam_from_world=cams[1:], targets_K=K, source_cam_from_world=cams[:1], **kw)  # fmt: skip
+    finally:
+        pipe.model.config = config
+    torch.testing.assert_close(both.depth, 0.5 * (plain.depth + mirrored.depth.flip(-1)))
+    torch.testing.assert_close(both.depth_samples, plain.depth_samples)  # the spread stays the call's
+    torch.testing.assert_close(both.depth_std, plain.depth_std)
+    with pytest.raises(ValueError, match="mirror_average"):
+        Z3DConfig(backbone_arch="vggt_toy", dit=dit_tiny(64, depth=1, num_heads=2), mirror_average="yes")

@@ -9,8 +9,9 @@ model's point estimate against the GT depth over each target's valid pixels): Sp
 correlation of that |error| with each predictor, averaged over the targets. The predictors: the
 std of the `--uncertainty-samples` samples (the shipped uncertainty); that std relative to the
 depth; the depth itself; the pixels no source sees (`target_pixels_seen`, from the GT); the pixels
-no source point of the 3DFM's depth landed on (the pipeline's `reprojected_depth`). Prints one
-JSON line: predictor -> [mean Spearman, targets].
+no source point of the 3DFM's depth landed on (the pipeline's `reprojected_depth`); the distance
+to the nearest pixel one landed on; the point estimate's log-depth gradient magnitude (its
+edges). Prints one JSON line: predictor -> [mean Spearman, targets].
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import json
 
 import numpy as np
 import torch
+from scipy.ndimage import distance_transform_edt
 
 from z3d.eval.diagnostics import DiagnosticsConfig, spearman, uncertainty_inputs, view_errors
 from z3d.eval.runner import target_pixels_seen
@@ -33,8 +35,9 @@ def main() -> None:
     parser.add_argument("--checkpoint", default="toy")
     parser.add_argument("--samples", type=int, default=20)
     parser.add_argument("--uncertainty-samples", type=int, default=16)
+    parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     pipeline = Z3DPipeline.from_pretrained(args.checkpoint)
     config = DiagnosticsConfig(
         split=args.split, samples=args.samples, uncertainty_samples=args.uncertainty_samples
@@ -45,13 +48,19 @@ def main() -> None:
         for v, valid, err in view_errors(sample, pred):
             std, depth = pred.depth_std[v][valid].numpy(), pred.depth[v][valid].numpy()
             landed = pred.reprojected_depth[v] > 0  # 0 where no source point landed
+            log_depth = pred.depth[v].clamp_min(1e-6).log().numpy()  # [H, W]
+            gy, gx = np.gradient(log_depth)
+            to_landed = distance_transform_edt(~landed.numpy()) if bool(landed.any()) else None
             predictors = {
                 "std": std,
                 "std / depth": std / depth,
                 "depth": depth,
                 "unseen": (~seen[v])[valid].numpy().astype(np.float64),
                 "no source point": (~landed)[valid].numpy().astype(np.float64),
+                "|grad log depth|": np.hypot(gx, gy)[valid.numpy()],
             }
+            if to_landed is not None:
+                predictors["distance to a landed point"] = to_landed[valid.numpy()]
             for name, x in predictors.items():
                 rho = spearman(x, err)
                 if np.isfinite(rho):

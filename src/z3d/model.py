@@ -81,6 +81,11 @@ class Z3DConfig:
         point_estimate: what a pipeline call reports as depth (``Z3DPointEstimate``):
             ``"samples"`` (the paper: the mean of the samples) or ``"conditional_mean"``
             (the decoded clean estimate of the sampler's first evaluation, at σ = 1).
+        mirror_average: average the point estimate with that of the mirrored world (source
+            images flipped horizontally, every camera mirrored with them:
+            :func:`z3d.geometry.cameras.mirror_cam_from_world`), flipped back: a second 3DFM
+            pass and, for the conditional mean, one more denoiser evaluation (an inference
+            choice on a trained model, like ``fill``; off: the paper).
     """
 
     backbone_arch: str = "vggt"
@@ -89,8 +94,11 @@ class Z3DConfig:
     fill: Z3DFill = "replicate"
     seen_tolerance: float | None = None
     point_estimate: Z3DPointEstimate = "samples"
+    mirror_average: bool = False
 
     def __post_init__(self) -> None:
+        if not isinstance(self.mirror_average, bool):
+            raise ValueError(f"Z3DConfig.mirror_average: expected true or false, got {self.mirror_average!r}")
         if self.seen_tolerance is not None and not (
             isinstance(self.seen_tolerance, int | float)
             and not isinstance(self.seen_tolerance, bool)

@@ -28,7 +28,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable, Sequence
 from contextlib import nullcontext
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -42,6 +42,8 @@ from z3d.backbones.preprocess import PreprocessMode, preprocess_images, to_rgb
 from z3d.diffusion.sampling import Solver, get_solver
 from z3d.geometry.cameras import (
     camera_centers,
+    mirror_cam_from_world,
+    mirror_intrinsics,
     similarity_fit,
     validate_cam_from_world,
     validate_finite,
@@ -96,7 +98,9 @@ class Z3DPrediction:
     Attributes:
         depth: z-depth at every target in the caller's units: the mean over samples, or with
             ``point_estimate="conditional_mean"`` the mean over samples of the decoded
-            conditional mean (each sample's σ = 1 estimate).
+            conditional mean (each sample's σ = 1 estimate); with ``Z3DConfig.mirror_average``,
+            averaged with the same estimate of the mirrored world, flipped back (the samples
+            and their std stay the unmirrored call's).
         depth_std: per-pixel standard deviation across samples (``num_samples > 1``, else None).
         depth_samples: every sample's depth.
         depth_conf: the DPT head's confidence, averaged over samples.
@@ -248,9 +252,9 @@ def set_z3d_options(payload: dict[str, Any], *, where: str = "config.json", **op
     """A pipeline ``config.json`` payload with ``z3d`` fields set, checked as loading checks it.
 
     For :func:`z3d.zoo.write_bundle`'s ``edit_config`` (``z3d bundle --z3d-fill`` /
-    ``--z3d-seen-tolerance`` / ``--z3d-point-estimate``): the inference choices made on a trained
-    model (``Z3DConfig.fill``, ``"rendered"`` only with ``rays_render``; ``Z3DConfig.seen_tolerance``;
-    ``Z3DConfig.point_estimate``).
+    ``--z3d-seen-tolerance`` / ``--z3d-point-estimate`` / ``--z3d-mirror-average``): the inference
+    choices made on a trained model (``Z3DConfig.fill``, ``"rendered"`` only with ``rays_render``;
+    ``Z3DConfig.seen_tolerance``; ``Z3DConfig.point_estimate``; ``Z3DConfig.mirror_average``).
     """
     if payload.get("format") != FORMAT or not isinstance(payload.get("z3d"), dict):
         raise ValueError(f"{where}: not a Z3D pipeline config (field 'format' must be {FORMAT!r})")
@@ -595,11 +599,27 @@ class Z3DPipeline:
         names = [f"targets_cam_from_world[{i}]" for i in range(tgt_pose.shape[0])]
         if target_names is not None:
             names = [f"{label} ({name!r})" for label, name in zip(names, target_names)]
-        return self._run(
+        pred = self._run(
             src_images, tgt_pose, K_out, src_pose, src_depth, metric_scale,
             num_steps=num_steps, num_samples=num_samples, seed=seed, solver=solver, names=names,
             progress=progress, fov_tolerance=fov_tolerance, point_estimate=point_estimate,
         )  # fmt: skip
+        if not self.model.config.mirror_average:
+            return pred
+        # The same call on the mirrored world (images flipped, cameras mirrored), its point
+        # estimate flipped back and averaged in. The conditional mean is the first estimate, so
+        # its mirrored pass needs one sample of one step.
+        cm = point_estimate == "conditional_mean"
+        width = int(src_images.shape[-1])
+        with timed("z3d/mirror"):
+            mirrored = self._run(
+                src_images.flip(-1), mirror_cam_from_world(tgt_pose), mirror_intrinsics(K_out, width),
+                None if src_pose is None else mirror_cam_from_world(src_pose),
+                None if src_depth is None else src_depth.flip(-1), metric_scale,
+                num_steps=1 if cm else num_steps, num_samples=1 if cm else num_samples, seed=seed,
+                solver=solver, names=names, fov_tolerance=fov_tolerance, point_estimate=point_estimate,
+            )  # fmt: skip
+        return replace(pred, depth=0.5 * (pred.depth + mirrored.depth.flip(-1)))
 
     def _run(
         self,

@@ -189,3 +189,26 @@ def test_deterministic():
     b = reproject_to_targets(depth, _K().expand(2, 3, 3), poses, _K()[None], target)
     assert torch.equal(a.depth, b.depth) and torch.equal(a.is_observed, b.is_observed)
     assert a.is_observed.any() and not a.is_observed.all()  # a mix of observed and filled pixels
+
+
+def test_the_mirrored_world_reprojects_to_the_flipped_depth():
+    """Reprojection is mirror-equivariant under mirror_cam_from_world / mirror_intrinsics.
+
+    The pixel-centre convention of both (column u -> W - 1 - u) is what makes the z-buffered
+    splat land on the flipped pixels exactly.
+    """
+    from z3d.geometry.cameras import mirror_cam_from_world, mirror_intrinsics
+
+    g = torch.Generator().manual_seed(3)
+    depth = 2.0 + torch.rand(1, H, W, generator=g, dtype=F64)
+    K_src, K_tgt = _K(cx=3.2), _K(f=9.0, cx=4.1, cy=2.2)
+    src, tgt = _cam_from_world([0.1, -0.1, 0.0], _rot_y(0.05)), _cam_from_world([0.25, 0.05, 0.2], _rot_y(-0.1))
+    plain = reproject_to_targets(depth, K_src[None], src[None], K_tgt[None], tgt[None])
+    mirrored = reproject_to_targets(
+        depth.flip(-1), mirror_intrinsics(K_src, W)[None], mirror_cam_from_world(src)[None],
+        mirror_intrinsics(K_tgt, W)[None], mirror_cam_from_world(tgt)[None],
+    )  # fmt: skip
+    assert 0.3 < float(plain.is_observed.double().mean()) < 1.0  # a real reprojection, with holes
+    assert torch.equal(mirrored.is_observed.flip(-1), plain.is_observed)
+    seen = plain.is_observed
+    torch.testing.assert_close(mirrored.depth.flip(-1)[seen], plain.depth[seen], rtol=0, atol=1e-12)

@@ -204,3 +204,40 @@ def test_render_method_is_optional_and_is_the_oracle_at_a_source_camera(eval_wor
     assert {r["method"] for r in rows} == {RENDER} and all(HOLE_FRACTION in r for r in rows)
     with pytest.raises(ValueError, match="unknown"):
         build_methods(sources, names=("Render",))
+
+
+def test_mirror_averaged_baseline_is_the_mean_with_its_mirrored_prediction_flipped_back(eval_world, eval_bundle):
+    """--mirror-average: (method(sample) + flip(method(mirror_sample(sample)))) / 2; refused for Z3D."""
+    from z3d.data.sample import mirror_sample
+    from z3d.eval.methods import DD, MirrorAveraged, MethodOutput, ReprojectionMethod
+    from z3d.eval.runner import iter_samples
+
+    _, sample = next(iter(iter_samples(eval_world, _config())))
+    twice = mirror_sample(mirror_sample(sample))
+    for field in ("images", "depth", "valid", "K", "cam_from_world"):
+        torch.testing.assert_close(getattr(twice.targets, field), getattr(sample.targets, field))
+    torch.testing.assert_close(mirror_sample(sample).sources.depth, sample.sources.depth.flip(-1))
+
+    class ColumnRamp:  # depth = the column index: its mirrored prediction, flipped back, is reversed
+        name, is_oracle, solver = "ramp", False, None
+
+        def predict(self, sample, *, scale, seed):
+            W = sample.targets.images.shape[-1]
+            return MethodOutput(depth=torch.arange(W, dtype=torch.float32).expand(sample.targets.depth.shape))
+
+    W = sample.targets.images.shape[-1]
+    ramp = MirrorAveraged(ColumnRamp()).predict(sample, scale=1.0, seed=0)
+    torch.testing.assert_close(ramp.depth, torch.full_like(ramp.depth, (W - 1) / 2))
+    sources = method_sources(eval_bundle, protocol="1to1")
+    (plain,), backbone = build_methods(sources, names=(REPROJECTION,))
+    (both,), _ = build_methods(sources, names=(REPROJECTION,), mirror_average=(REPROJECTION,))
+    assert isinstance(both, MirrorAveraged) and both.name == REPROJECTION
+    a = plain.predict(sample, scale=2.0, seed=0)
+    b = ReprojectionMethod(backbone).predict(mirror_sample(sample), scale=2.0, seed=0)
+    out = both.predict(sample, scale=2.0, seed=0)
+    torch.testing.assert_close(out.depth, 0.5 * (a.depth + b.depth.flip(-1)))
+    torch.testing.assert_close(out.observed, a.observed)  # the coverage stays the unmirrored one's
+    with pytest.raises(ValueError, match="Z3DConfig.mirror_average"):
+        build_methods(sources, names=(Z3D, DD), mirror_average=(Z3D,))
+    with pytest.raises(ValueError, match="not among the methods"):
+        build_methods(sources, names=(REPROJECTION,), mirror_average=(DD,))

@@ -289,3 +289,34 @@ def test_validate_finite_integer_input() -> None:
     validate_finite(torch.arange(3), field="idx")
     with pytest.raises(ValueError, match="points"):
         validate_finite(torch.tensor([[0.0, float("nan")]]), field="points")
+
+
+def test_mirrored_camera_sees_the_mirrored_world_as_the_flipped_image() -> None:
+    """F p through (mirror_intrinsics(K), mirror_cam_from_world(T)) lands at column W - 1 - u of p."""
+    from z3d.geometry.cameras import mirror_cam_from_world, mirror_intrinsics, validate_cam_from_world
+
+    gen = torch.Generator().manual_seed(0)
+    axis = torch.nn.functional.normalize(torch.randn(3, generator=gen, dtype=torch.float64), dim=0)
+    angle = 0.7
+    skew = torch.tensor([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    R = torch.eye(3, dtype=torch.float64) + torch.sin(torch.tensor(angle)) * skew
+    R = R + (1 - torch.cos(torch.tensor(angle))) * skew @ skew
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3], T[:3, 3] = R, torch.tensor([0.3, -0.2, 4.0], dtype=torch.float64)
+    K = torch.tensor([[50.0, 0.5, 30.0], [0.0, 48.0, 22.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    W = 64
+    points = torch.randn(20, 3, generator=gen, dtype=torch.float64)  # [N, 3], world
+
+    def pixels(K, T, p):
+        cam = p @ T[:3, :3].T + T[:3, 3]  # [N, 3]
+        uvw = cam @ K.T
+        return uvw[:, :2] / uvw[:, 2:]  # [N, 2]
+
+    mirrored_T = mirror_cam_from_world(T)
+    validate_cam_from_world(mirrored_T)  # still a proper rigid transform
+    flip = torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64)
+    uv, uv_m = pixels(K, T, points), pixels(mirror_intrinsics(K, W), mirrored_T, points * flip)
+    torch.testing.assert_close(uv_m[:, 0], (W - 1) - uv[:, 0])
+    torch.testing.assert_close(uv_m[:, 1], uv[:, 1])
+    torch.testing.assert_close(mirror_cam_from_world(mirrored_T), T)  # an involution
+    torch.testing.assert_close(mirror_intrinsics(mirror_intrinsics(K, W), W), K)

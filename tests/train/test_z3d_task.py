@@ -476,6 +476,44 @@ def test_decoded_depth_terms_add_to_the_loss(toy, tmp_path, weight):
         replace(config, **{weight: -1.0})
 
 
+def test_depth_l1_is_free_of_what_the_view_alignment_removes():
+    """The "scale" L1 ignores a per-view depth factor, "affine" a factor and a shift; neither ignores structure."""
+    from z3d.train.z3d_task import depth_l1
+
+    gen = torch.Generator().manual_seed(0)
+    log_d = 1.0 + 0.3 * torch.randn(2, 3, 8, 8, generator=gen)  # [B, S, H, W]
+    d = log_d.exp()
+    factor = torch.tensor([1.7, 0.6, 2.5]).view(1, 3, 1, 1)  # one per view
+    scaled, shifted = (d * factor).log() - log_d, (d * factor + 0.4).log() - log_d
+    assert float(depth_l1(scaled)) > 0.4  # the plain L1 pays for the scale
+    assert float(depth_l1(scaled, "scale")) < 1e-6
+    assert float(depth_l1(shifted, "scale")) > 1e-3  # a shift is not a log offset
+    assert float(depth_l1(shifted, "affine", log_reference=log_d)) < 1e-4
+    noisy = (d * (1 + 0.1 * torch.randn(d.shape, generator=gen)) * factor + 0.4).log() - log_d
+    structure = depth_l1(noisy, "affine", log_reference=log_d)
+    assert 0.03 < float(structure) < 0.15  # ~ E|0.1 N(0, 1)| = 0.08 is left
+    x = noisy.clone().requires_grad_(True)
+    depth_l1(x, "affine", log_reference=log_d).backward()
+    assert x.grad is not None and float(x.grad.abs().sum()) > 0
+    with pytest.raises(ValueError, match="log_reference"):
+        depth_l1(noisy, "affine")
+    with pytest.raises(ValueError, match="invariance"):
+        depth_l1(noisy, "shift")
+
+
+@pytest.mark.parametrize("invariance", ["scale", "affine"])
+def test_depth_loss_invariance_is_wired_into_the_loss(toy, tmp_path, invariance):
+    """The same run with another invariance of the decoded-depth L1 gives another first loss."""
+    base = replace(_config(toy, steps=1), depth_loss_weight=1.0)
+    plain = run_z3d_training(base, out_dir=tmp_path / "plain", cpu=True)
+    other = run_z3d_training(
+        replace(base, depth_loss_invariance=invariance), out_dir=tmp_path / invariance, cpu=True
+    )
+    assert abs(_losses(other.history)[0] - _losses(plain.history)[0]) > 1e-6
+    with pytest.raises(ValueError, match="depth_loss_invariance"):
+        replace(base, depth_loss_invariance="shift")
+
+
 def test_x0_weighting_is_the_velocity_mse_times_sigma_squared(toy):
     """`flow_loss_weighting="x0"`: the clean-token MSE, σ² times the velocity MSE of the same draw."""
     from z3d.diffusion.schedules import sample_training_sigmas

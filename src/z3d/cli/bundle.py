@@ -71,6 +71,11 @@ def bundle(
         "--z3d-point-estimate",
         help="the Z3D models' reported depth: samples | conditional_mean (Z3DConfig.point_estimate)",
     ),
+    z3d_mirror_average: bool | None = typer.Option(
+        None,
+        "--z3d-mirror-average/--no-z3d-mirror-average",
+        help="the Z3D models average their depth with that of the mirrored world (Z3DConfig.mirror_average)",
+    ),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace a non-empty --out"),
 ) -> None:
     """Write a model bundle (see z3d.zoo): one backbone, the models, optionally demo scenes."""
@@ -79,7 +84,10 @@ def bundle(
     from z3d.utils.io import check_output_dir
     from z3d.zoo import write_bundle
 
-    options = {"fill": z3d_fill, "seen_tolerance": z3d_seen_tolerance, "point_estimate": z3d_point_estimate}
+    options = {
+        "fill": z3d_fill, "seen_tolerance": z3d_seen_tolerance, "point_estimate": z3d_point_estimate,
+        "mirror_average": z3d_mirror_average,
+    }  # fmt: skip
     options = {k: v for k, v in options.items() if v is not None}
     models = {
         k: v

@@ -74,6 +74,12 @@ def run(
         help="Z3D's depth: samples (their mean) | conditional_mean (the denoiser's estimate at sigma = 1, "
         "samples for the spread); default: the model's Z3DConfig.point_estimate",
     ),
+    mirror_average: str | None = typer.Option(
+        None,
+        "--mirror-average",
+        help="comma list of baselines averaged with their prediction of the mirrored sample (e.g. DD; "
+        "Z3D's is its model's Z3DConfig.mirror_average)",
+    ),
     max_per_scene: int | None = typer.Option(
         None, "--max-per-scene", min=1, help="first N sequences per scene and bucket"
     ),
@@ -133,12 +139,15 @@ def run(
         }
         if point_estimate is not None:  # runs made before the option keep their identity
             identity["point_estimate"] = point_estimate
+        mirrored = _split_list(mirror_average, "--mirror-average") if mirror_average else ()
+        if mirrored:  # likewise
+            identity["mirror_average"] = list(mirrored)
         # Refuse another run's --out before any model is loaded (evaluate claims it for real).
         claim_run_dir(out, run_identity(config, methods=names, root=data, extra=identity),
                       overwrite=overwrite, check_only=True)  # fmt: skip
         built, backbone = build_methods(
             sources, names=names, num_steps=num_steps, num_samples=samples, solver=solver,
-            z3d_point_estimate=point_estimate,
+            z3d_point_estimate=point_estimate, mirror_average=tuple(mirrored),
         )  # fmt: skip
     except (ValueError, FileNotFoundError, KeyError) as err:
         raise typer.BadParameter(str(err)) from None

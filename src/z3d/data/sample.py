@@ -13,12 +13,13 @@ camera; ``ldi`` the first L surfaces along each pixel ray (z-depth, 0 = no surfa
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 
+from z3d.geometry.cameras import mirror_cam_from_world, mirror_intrinsics
 from z3d.utils.shapes import check_shapes
 
 
@@ -125,6 +126,32 @@ class Z3DSample:
         elif not isinstance(self.meta, Mapping):
             raise ValueError(f"meta: expected a mapping, got {type(self.meta).__name__}")
         return self
+
+
+def mirror_views(views: Views) -> Views:
+    """The same views of the world mirrored across its x = 0 plane: every map flipped left to right.
+
+    Cameras follow (:func:`z3d.geometry.cameras.mirror_cam_from_world`, ``mirror_intrinsics``),
+    so the mirrored views are a consistent posed set, and mirroring twice gives the views back.
+
+    Shapes:
+        views: any :class:`Views` (unbatched or batched) -> the same shapes.
+    """
+    width = int(views.images.shape[-1])
+    return replace(
+        views,
+        images=views.images.flip(-1),
+        depth=views.depth.flip(-1),
+        valid=views.valid.flip(-1),
+        K=mirror_intrinsics(views.K, width),
+        cam_from_world=mirror_cam_from_world(views.cam_from_world),
+        ldi=None if views.ldi is None else views.ldi.flip(-1),
+    )
+
+
+def mirror_sample(sample: Z3DSample) -> Z3DSample:
+    """:func:`mirror_views` of a sample's sources and targets (the same mirrored world)."""
+    return replace(sample, sources=mirror_views(sample.sources), targets=mirror_views(sample.targets))
 
 
 def _pad_layers(ldi: torch.Tensor, num_layers: int) -> torch.Tensor:

@@ -30,6 +30,7 @@ from z3d.eval.methods import (
     DepthDiffusionMethod,
     EvalMethod,
     LVSMMethod,
+    MirrorAveraged,
     OracleMethod,
     RenderMethod,
     ReprojectionMethod,
@@ -98,6 +99,7 @@ def build_methods(
     z3d_steps: int | None = None,
     z3d_solver: str | None = None,
     z3d_point_estimate: str | None = None,
+    mirror_average: tuple[str, ...] = (),
 ) -> tuple[list[EvalMethod], nn.Module]:
     """Load the requested methods (sharing one backbone); returns them and the backbone.
 
@@ -105,7 +107,9 @@ def build_methods(
     (the demo draws several for its uncertainty map and one for DD). Z3D and DD sample with
     ``num_steps`` steps of ``solver`` (:data:`z3d.diffusion.sampling.SOLVERS`);
     ``z3d_steps`` / ``z3d_solver`` override Z3D's (the demo's few-step Z3D beside a 50-step DD);
-    ``z3d_point_estimate`` overrides the model's ``Z3DConfig.point_estimate``.
+    ``z3d_point_estimate`` overrides the model's ``Z3DConfig.point_estimate``;
+    ``mirror_average`` names the baselines averaged with their mirrored prediction
+    (:class:`~z3d.eval.methods.MirrorAveraged`; Z3D's is its ``Z3DConfig.mirror_average``).
 
     Raises:
         ValueError: an unknown method name, or a requested method whose model is missing.
@@ -123,6 +127,13 @@ def build_methods(
     unknown = [n for n in names if n not in known]
     if unknown:
         raise ValueError(f"methods: unknown {unknown} (known: {', '.join(known)})")
+    if Z3D in mirror_average:
+        raise ValueError(
+            "mirror average: Z3D's is its model's Z3DConfig.mirror_average (z3d bundle --z3d-mirror-average)"
+        )
+    unasked = [n for n in mirror_average if n not in names]
+    if unasked:
+        raise ValueError(f"mirror average: {unasked} not among the methods evaluated ({', '.join(names)})")
     needs = {Z3D: sources.z3d, DD: sources.dd, LVSM: sources.lvsm}
     missing = [n for n in names if n in needs and needs[n] is None]
     if missing:
@@ -158,4 +169,6 @@ def build_methods(
             methods.append(OracleMethod(backbone))
         elif name == RENDER:
             methods.append(RenderMethod(backbone))
+        if name in mirror_average:
+            methods[-1] = MirrorAveraged(methods[-1])
     return methods, backbone

@@ -33,7 +33,7 @@ On request only (``--methods``, :data:`OPTIONAL_METHOD_NAMES`):
 from __future__ import annotations
 
 from contextlib import nullcontext
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import torch
@@ -42,7 +42,7 @@ from torch import nn
 from z3d.baselines.depth_diffusion import DepthDiffusionModel
 from z3d.baselines.lvsm import LVSMPlus3DFM
 from z3d.baselines.reprojection import reproject_to_targets
-from z3d.data.sample import Z3DSample
+from z3d.data.sample import Z3DSample, mirror_sample
 from z3d.diffusion.sampling import Solver, get_solver
 from z3d.geometry.rays import render_source_views
 from z3d.model import source_depth_scale
@@ -57,6 +57,7 @@ __all__ = [
     "MethodOutput",
     "OPTIONAL_METHOD_NAMES",
     "OracleMethod",
+    "MirrorAveraged",
     "RenderMethod",
     "ReprojectionMethod",
     "Z3DMethod",
@@ -98,6 +99,27 @@ class EvalMethod(Protocol):
     solver: str | None
 
     def predict(self, sample: Z3DSample, *, scale: float, seed: int) -> MethodOutput: ...
+
+
+class MirrorAveraged:
+    """Any method's depth averaged with its depth of the mirrored sample, flipped back.
+
+    The mirrored sample (:func:`z3d.data.sample.mirror_sample`) is the same scene mirrored
+    across x = 0 with every camera mirrored to match, so a method's two predictions estimate the
+    same depth from different pixels; their mean is the test-time average the shipped Z3D takes
+    through ``Z3DConfig.mirror_average``, here for a baseline (DD, reprojection, ...) so that it
+    is compared on equal terms. The samples, synthesised images and coverage stay the unmirrored
+    prediction's.
+    """
+
+    def __init__(self, method: EvalMethod) -> None:
+        self.method = method
+        self.name, self.is_oracle, self.solver = method.name, method.is_oracle, method.solver
+
+    def predict(self, sample: Z3DSample, *, scale: float, seed: int) -> MethodOutput:
+        plain = self.method.predict(sample, scale=scale, seed=seed)
+        mirrored = self.method.predict(mirror_sample(sample), scale=scale, seed=seed)
+        return replace(plain, depth=0.5 * (plain.depth + mirrored.depth.flip(-1)))
 
 
 def _autocast(device: torch.device, enabled: bool):

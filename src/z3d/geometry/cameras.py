@@ -21,6 +21,8 @@ __all__ = [
     "camera_centers",
     "check_rigid_shape",
     "invert_rigid",
+    "mirror_cam_from_world",
+    "mirror_intrinsics",
     "pose_vector_12d",
     "relative_pose",
     "similarity_fit",
@@ -255,6 +257,40 @@ def invert_rigid(T: torch.Tensor) -> torch.Tensor:
     t_inv = -(R_inv @ T[..., :3, 3:4])  # [..., 3, 1]
     out = torch.cat([R_inv, t_inv], dim=-1)  # [..., 3, 4]
     return to_homogeneous(out) if T.shape[-2] == 4 else out
+
+
+def mirror_cam_from_world(T: torch.Tensor) -> torch.Tensor:
+    """The pose of a camera in the world mirrored across its x = 0 plane, image x flipped.
+
+    With ``F = diag(-1, 1, 1)`` on both sides (``F R F``, ``F t``), a world point ``F p`` seen by
+    the mirrored camera lands at the mirrored pixel of ``p``: the view of the mirrored world is the
+    horizontally flipped image (with :func:`mirror_intrinsics`). ``F R F`` is a proper rotation,
+    and relative poses mirror alike, so a pose in source 0's frame stays in it.
+
+    Shapes:
+        T: [..., 4, 4] or [..., 3, 4] -> same.
+    """
+    check_rigid_shape(T, field="T")
+    sign = torch.tensor([-1.0, 1.0, 1.0], dtype=T.dtype, device=T.device)
+    out = T.clone()
+    out[..., :3, :3] = T[..., :3, :3] * sign[:, None] * sign[None, :]  # F R F
+    out[..., :3, 3] = T[..., :3, 3] * sign  # F t
+    return out
+
+
+def mirror_intrinsics(K: torch.Tensor, width: int) -> torch.Tensor:
+    """``K`` of the horizontally flipped image of ``width`` pixels (integer pixel centres).
+
+    Column ``u`` becomes ``width - 1 - u``; with :func:`mirror_cam_from_world` the focal length
+    keeps its sign and the principal point moves to ``width - 1 - cx`` (skew flips its sign).
+
+    Shapes:
+        K: [..., 3, 3] -> [..., 3, 3].
+    """
+    out = K.clone()
+    out[..., 0, 2] = (width - 1) - K[..., 0, 2]
+    out[..., 0, 1] = -K[..., 0, 1]
+    return out
 
 
 def relative_pose(cam_from_world_tgt: torch.Tensor, cam_from_world_src: torch.Tensor) -> torch.Tensor:

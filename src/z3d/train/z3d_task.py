@@ -51,6 +51,7 @@ from z3d.utils.io import resolve_model_dir
 
 log = logging.getLogger(__name__)
 RUN_CONFIG_NAME = "run_config.json"  # the run directory's resolved config (as every `z3d train` family)
+DEPTH_LOSS_INVARIANCES = ("none", "scale", "affine")  # Z3DTrainConfig.depth_loss_invariance
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -113,6 +114,10 @@ class Z3DTrainConfig:
             clean-token error by 1/σ²) or ``"x0"`` (the MSE of the clean tokens the prediction
             implies, every σ alike; the high-noise end, where the sampler decides the structure,
             weighs as much as the last denoising steps).
+        depth_loss_invariance: what the decoded-depth L1 is free of, per target view
+            (:func:`depth_l1`): ``"none"``, ``"scale"`` (a depth scale) or ``"affine"`` (a
+            scale and a shift, the evaluation's per-view alignment); the gradient term is
+            free of a scale already.
     """
 
     stage: Literal[1, 2] = 1
@@ -127,8 +132,14 @@ class Z3DTrainConfig:
     depth_loss_weight: float = 0.0
     depth_grad_loss_weight: float = 0.0
     flow_loss_weighting: Literal["velocity", "x0"] = "velocity"
+    depth_loss_invariance: Literal["none", "scale", "affine"] = "none"
 
     def __post_init__(self) -> None:
+        if self.depth_loss_invariance not in DEPTH_LOSS_INVARIANCES:
+            raise ValueError(
+                f"Z3DTrainConfig.depth_loss_invariance: expected one of {DEPTH_LOSS_INVARIANCES}, "
+                f"got {self.depth_loss_invariance!r}"
+            )
         if self.flow_loss_weighting not in FLOW_LOSS_WEIGHTINGS:
             raise ValueError(
                 f"Z3DTrainConfig.flow_loss_weighting: expected one of {FLOW_LOSS_WEIGHTINGS}, "
@@ -265,7 +276,8 @@ def decoded_log_depth_residual(
     *,
     grid: tuple[int, int],
     sources: Sequence[torch.Tensor],
-) -> torch.Tensor:
+    return_reference: bool = False,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """log d̂ − log d: the frozen DPT head's depths of the estimated and of the true tokens.
 
     ``x0_hat`` is the clean estimate the prediction implies (standardised, with gradients);
@@ -275,7 +287,7 @@ def decoded_log_depth_residual(
 
     Shapes:
         x0_hat [B, S_tgt, P, C] (standardised), x0_tokens [B, S_tgt, P, C] (raw), sources L x
-        [B, S_src, P, C] -> [B, S_tgt, H, W].
+        [B, S_src, P, C] -> [B, S_tgt, H, W] (with ``return_reference``, also log d [B, S_tgt, H, W]).
     """
     target_tap, num_taps = model.backbone.target_tap, len(model.backbone.tap_layers)
 
@@ -288,7 +300,45 @@ def decoded_log_depth_residual(
     with torch.no_grad():
         reference = depth_of(x0_tokens.float()).clamp(min=1e-6).log()
     estimate = depth_of(model.standardizer.denormalize(x0_hat)).clamp(min=1e-6).log()
-    return estimate - reference
+    return (estimate - reference, reference) if return_reference else estimate - reference
+
+
+def depth_l1(
+    residual: torch.Tensor, invariance: str = "none", *, log_reference: torch.Tensor | None = None
+) -> torch.Tensor:
+    """The decoded-depth loss of a log-depth residual ``log d̂ − log d``, free of what the
+    evaluation's per-view alignment removes.
+
+    - ``"none"``: the mean absolute residual.
+    - ``"scale"``: each view's residual less its median (the L1-optimal removal of a log offset,
+      i.e. of a depth scale).
+    - ``"affine"``: the mean absolute relative error ``|s d̂ + t − d| / d`` after each view's
+      least-squares scale and shift (of the relative error, solved in closed form, with
+      gradients through them): the evaluation's AbsRel but for its robust (IRLS) fit. Needs
+      ``log_reference`` (``log d``).
+
+    Shapes:
+        residual [..., H, W], log_reference [..., H, W] -> [] (scalar).
+    """
+    if invariance == "none":
+        return residual.abs().mean()
+    flat = residual.flatten(-2)  # [..., H*W]
+    if invariance == "scale":
+        return (flat - flat.median(dim=-1, keepdim=True).values).abs().mean()
+    if invariance != "affine":
+        raise ValueError(f"depth_l1: invariance must be one of {DEPTH_LOSS_INVARIANCES}, got {invariance!r}")
+    if log_reference is None:
+        raise ValueError("depth_l1: invariance 'affine' needs log_reference")
+    ratio = flat.exp()  # d̂ / d   [..., N]
+    inv = (-log_reference.flatten(-2)).exp()  # 1 / d   [..., N]
+    # min over (s, t) of sum (s * ratio + t * inv - 1)^2: the 2x2 normal equations, a small ridge.
+    a, b, c = (ratio * ratio).sum(-1), (ratio * inv).sum(-1), (inv * inv).sum(-1)  # [...]
+    p, q = ratio.sum(-1), inv.sum(-1)
+    ridge = 1e-6 * (a + c)
+    det = (a + ridge) * (c + ridge) - b * b
+    scale = ((c + ridge) * p - b * q) / det
+    shift = ((a + ridge) * q - b * p) / det
+    return (scale[..., None] * ratio + shift[..., None] * inv - 1.0).abs().mean()
 
 
 class Z3DTrainModule(nn.Module):
@@ -304,9 +354,11 @@ class Z3DTrainModule(nn.Module):
         depth_loss_weight: float = 0.0,
         depth_grad_loss_weight: float = 0.0,
         flow_loss_weighting: str = "velocity",
+        depth_loss_invariance: str = "none",
     ) -> None:
         super().__init__()
         self.flow_loss_weighting = flow_loss_weighting
+        self.depth_loss_invariance = depth_loss_invariance
         self.denoiser = model.denoiser
         self.standardizer = model.standardizer
         self._outside = Outside(model)
@@ -346,12 +398,13 @@ class Z3DTrainModule(nn.Module):
         if not with_depth:
             return out
         flow_mse, x0_hat, _ = out
-        residual = decoded_log_depth_residual(
-            z3d, x0_hat, tokens, grid=grid, sources=taps
-        )  # [B, S_tgt, H, W]
+        residual, log_reference = decoded_log_depth_residual(
+            z3d, x0_hat, tokens, grid=grid, sources=taps, return_reference=True
+        )  # [B, S_tgt, H, W] each
         loss = flow_mse
         if self.depth_loss_weight > 0:
-            loss = loss + self.depth_loss_weight * residual.abs().mean()
+            l1 = depth_l1(residual, self.depth_loss_invariance, log_reference=log_reference)
+            loss = loss + self.depth_loss_weight * l1
         if self.depth_grad_loss_weight > 0:
             loss = loss + self.depth_grad_loss_weight * multiscale_gradient_l1(residual)
         return loss
@@ -446,6 +499,7 @@ class Z3DTask(FrozenBackboneTask):
             depth_loss_weight=cfg.depth_loss_weight,
             depth_grad_loss_weight=cfg.depth_grad_loss_weight,
             flow_loss_weighting=cfg.flow_loss_weighting,
+            depth_loss_invariance=cfg.depth_loss_invariance,
         )
 
     def train_dataset(self) -> Dataset:
