@@ -30,7 +30,8 @@
 # sigmas drawn nearer 1: z3d_render_lm1_s1; with a share of them at exactly 1: half,
 # z3d_render_one50_s1 (its stage 2: z3d_render_one50_s2; 1200 steps: z3d_render_one50_1200_s1, its stage 2:
 # z3d_render_one50_1200_s2; continued to 2400: z3d_render_one50_c2400_s1, z3d_render_one50_c2400_s2;
-# three quarters: z3d_render_one75_1200_s1, z3d_render_one75_1200_s2; the depth L1 free of a per-view
+# three quarters: z3d_render_one75_1200_s1, z3d_render_one75_1200_s2; nine tenths:
+# z3d_render_one90_1200_s1, z3d_render_one90_1200_s2; the depth L1 free of a per-view
 # scale: z3d_render_one50_si_1200_s1, z3d_render_one50_si_1200_s2; of a scale and shift:
 # z3d_render_one50_ssi_1200_s1, z3d_render_one50_ssi_1200_s2),
 # all (a regressor of the conditional mean), z3d_render_one100_s1 (1200 steps:
@@ -445,6 +446,12 @@ step_z3d_render_one75_1200_s1() {
     --set model.flow.train_sigma_one_fraction=0.75
 }
 step_z3d_render_one75_1200_s2() { render_s2 render_one75_1200 0.75; }
+# Nine tenths of the samples at sigma = 1 for 1200 steps, and its stage 2.
+step_z3d_render_one90_1200_s1() {
+  render_arm render_one90_1200_s1 1200 300 --set train.keep_checkpoints=4 \
+    --set model.flow.train_sigma_one_fraction=0.9
+}
+step_z3d_render_one90_1200_s2() { render_s2 render_one90_1200 0.9; }
 # The 1200-step stage 1 continued for 1200 more steps (a second warm-up and decay, another data
 # order), 2400 in all, and its stage 2 (the same share at sigma = 1).
 step_z3d_render_one50_c2400_s1() {

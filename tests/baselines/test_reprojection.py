@@ -202,7 +202,10 @@ def test_the_mirrored_world_reprojects_to_the_flipped_depth():
     g = torch.Generator().manual_seed(3)
     depth = 2.0 + torch.rand(1, H, W, generator=g, dtype=F64)
     K_src, K_tgt = _K(cx=3.2), _K(f=9.0, cx=4.1, cy=2.2)
-    src, tgt = _cam_from_world([0.1, -0.1, 0.0], _rot_y(0.05)), _cam_from_world([0.25, 0.05, 0.2], _rot_y(-0.1))
+    src, tgt = (
+        _cam_from_world([0.1, -0.1, 0.0], _rot_y(0.05)),
+        _cam_from_world([0.25, 0.05, 0.2], _rot_y(-0.1)),
+    )
     plain = reproject_to_targets(depth, K_src[None], src[None], K_tgt[None], tgt[None])
     mirrored = reproject_to_targets(
         depth.flip(-1), mirror_intrinsics(K_src, W)[None], mirror_cam_from_world(src)[None],

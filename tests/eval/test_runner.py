@@ -206,10 +206,12 @@ def test_render_method_is_optional_and_is_the_oracle_at_a_source_camera(eval_wor
         build_methods(sources, names=("Render",))
 
 
-def test_mirror_averaged_baseline_is_the_mean_with_its_mirrored_prediction_flipped_back(eval_world, eval_bundle):
+def test_mirror_averaged_baseline_is_the_mean_with_its_mirrored_prediction_flipped_back(
+    eval_world, eval_bundle
+):
     """--mirror-average: (method(sample) + flip(method(mirror_sample(sample)))) / 2; refused for Z3D."""
     from z3d.data.sample import mirror_sample
-    from z3d.eval.methods import DD, MirrorAveraged, MethodOutput, ReprojectionMethod
+    from z3d.eval.methods import DD, MethodOutput, MirrorAveraged, ReprojectionMethod
     from z3d.eval.runner import iter_samples
 
     _, sample = next(iter(iter_samples(eval_world, _config())))
