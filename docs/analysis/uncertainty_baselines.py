@@ -46,21 +46,20 @@ def main() -> None:
     for sample, pred in uncertainty_inputs(pipeline, args.data, config):
         seen = target_pixels_seen(sample)  # [S_tgt, H, W]
         for v, valid, err in view_errors(sample, pred):
-            std, depth = pred.depth_std[v][valid].numpy(), pred.depth[v][valid].numpy()
-            landed = pred.reprojected_depth[v] > 0  # 0 where no source point landed
-            log_depth = pred.depth[v].clamp_min(1e-6).log().numpy()  # [H, W]
-            gy, gx = np.gradient(log_depth)
-            to_landed = distance_transform_edt(~landed.numpy()) if bool(landed.any()) else None
+            keep = valid.numpy()  # [H, W]
+            std, depth = pred.depth_std[v].numpy()[keep], pred.depth[v].numpy()[keep]
+            landed = (pred.reprojected_depth[v] > 0).numpy()  # 0 where no source point landed
+            gy, gx = np.gradient(pred.depth[v].clamp_min(1e-6).log().numpy())  # [H, W] each
             predictors = {
                 "std": std,
                 "std / depth": std / depth,
                 "depth": depth,
-                "unseen": (~seen[v])[valid].numpy().astype(np.float64),
-                "no source point": (~landed)[valid].numpy().astype(np.float64),
-                "|grad log depth|": np.hypot(gx, gy)[valid.numpy()],
+                "unseen": (~seen[v]).numpy()[keep].astype(np.float64),
+                "no source point": (~landed)[keep].astype(np.float64),
+                "|grad log depth|": np.hypot(gx, gy)[keep],
             }
-            if to_landed is not None:
-                predictors["distance to a landed point"] = to_landed[valid.numpy()]
+            if landed.any():
+                predictors["distance to a landed point"] = distance_transform_edt(~landed)[keep]
             for name, x in predictors.items():
                 rho = spearman(x, err)
                 if np.isfinite(rho):

@@ -147,7 +147,7 @@ def run(
                       overwrite=overwrite, check_only=True)  # fmt: skip
         built, backbone = build_methods(
             sources, names=names, num_steps=num_steps, num_samples=samples, solver=solver,
-            z3d_point_estimate=point_estimate, mirror_average=tuple(mirrored),
+            z3d_point_estimate=point_estimate, mirror_average=mirrored,
         )  # fmt: skip
     except (ValueError, FileNotFoundError, KeyError) as err:
         raise typer.BadParameter(str(err)) from None
