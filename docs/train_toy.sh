@@ -36,7 +36,7 @@
 # z3d_render_one50_ssi_1200_s1, z3d_render_one50_ssi_1200_s2),
 # all (a regressor of the conditional mean), z3d_render_one100_s1 (1200 steps:
 # z3d_render_one100_1200_s1; on 600 rooms: world_600 features_1to1_600_6400_render
-# z3d_render_one100_600_s1) (THREADS=2 where one runs alone).
+# z3d_render_one100_600_s1) (THREADS=2 where one runs alone); the shipped Z3D's error head: z3d_error_head.
 # BF16=1 encodes the caches under bf16 autocast (only where the CPU has AMX; fp32 elsewhere).
 # Re-runnable: a finished run (OUT/model/config.json) is skipped, a begun one (a non-empty OUT)
 # resumes from its last checkpoint (from step 0 when it has none: `z3d train` refuses a non-empty
@@ -489,6 +489,17 @@ step_z3d_render2000_s2() {
   train "$R/render2000_s2" z3d train z3d --config toy --stage 2 --backbone "$BB" --data "$D" \
     --features "$C/toy_2to4_train_1600_render" --init "$R/render2000_s1/model" --out "$R/render2000_s2" \
     --threads 1 --set train.seed=0 --set train.steps=600 --set train.ckpt_every=100 "${RENDER[@]}"
+}
+
+# The error head of the shipped Z3D (Z3D=the pipeline, default this script's three-quarter stage 2;
+# the shipped head was fitted on its float16 bundle member, data/bundle_v7/z3d_2to4; DV=the
+# validation rooms), fitted on the model's frozen outputs; the examples are cached in the run, so a
+# rerun of a begun run reuses them (`z3d train z3d-error` resumes by itself).
+step_z3d_error_head() {
+  [[ -f $R/error_head_v1/model/config.json ]] && { echo "skip $R/error_head_v1 (finished)"; return; }
+  timed error_head_v1 z3d train z3d-error --z3d "${Z3D:-$R/render_one75_1200_s2/model}" --data "$D" \
+    --val-data "${DV:-data/toy112_val}" \
+    --out "$R/error_head_v1" --threads "${THREADS:-2}"
 }
 
 # LVSM does not use the 3DFM (it renders RGB; the 3DFM reads its output at evaluation).

@@ -451,3 +451,47 @@ def test_mirror_average_is_the_mirrored_worlds_estimate_flipped_back_and_average
     torch.testing.assert_close(both.depth_std, plain.depth_std)
     with pytest.raises(ValueError, match="mirror_average"):
         Z3DConfig(backbone_arch="vggt_toy", dit=dit_tiny(64, depth=1, num_heads=2), mirror_average="yes")
+
+
+def test_error_head_reports_the_expected_error_of_the_conditional_mean_and_round_trips(tmp_path) -> None:
+    """depth_error = exp(head(error_inputs)) * depth; the depth is the head-less model's; saved and loaded strictly."""
+    import dataclasses
+
+    from z3d.heads.error import ErrorHeadConfig
+    from z3d.probes.error_task import with_error_head
+
+    plain = tiny_pipeline(5, camera_conditioning="rays_render")
+    head = ErrorHeadConfig(token_dim=64, patch_size=14, hidden_dim=16)
+    pipe = with_error_head(plain, head, seed=3)
+    with torch.no_grad():
+        for p in pipe.model.error_head.conv2.parameters():  # off its constant start
+            p.normal_(generator=torch.Generator().manual_seed(2))
+    images = torch.rand(1, 3, 56, 56, generator=torch.Generator().manual_seed(1))
+    cams, K = _cameras(3), _K(2, W=56, H=56)
+    kw = dict(num_steps=2, seed=4, metric_scale=2.0, point_estimate="conditional_mean")
+    call = dict(targets_cam_from_world=cams[1:], targets_K=K, source_cam_from_world=cams[:1])
+    pred = pipe(images, **call, **kw, return_error_inputs=True)
+    ref = plain(images, **call, **kw)
+    torch.testing.assert_close(pred.depth, ref.depth)  # the head never changes the depth
+    assert ref.depth_error is None and ref.error_inputs is None
+    inputs = pred.error_inputs
+    assert len(inputs.tokens) == 2 and inputs.pixels.shape == (2, 3, 56, 56)
+    torch.testing.assert_close(inputs.depth, pred.depth)
+    log_b = pipe.model.error_head([t[None] for t in inputs.tokens], inputs.pixels[None], grid=(4, 4))[0]
+    torch.testing.assert_close(pred.depth_error, log_b.exp() * pred.depth)
+    assert float(pred.depth_error.std()) > 0
+    assert pipe(images, **call, **{**kw, "point_estimate": "samples"}).depth_error is None
+    with pytest.raises(ValueError, match="conditional_mean"):
+        pipe(images, **call, **{**kw, "point_estimate": "samples"}, return_error_inputs=True)
+    # mirror_average averages the two passes' expected errors as it averages their depths
+    pipe.model.config = dataclasses.replace(pipe.model.config, mirror_average=True)
+    both = pipe(images, **call, **kw)
+    assert not torch.allclose(both.depth_error, pred.depth_error)
+    pipe.save_pretrained(tmp_path / "with_head")
+    loaded = type(pipe).from_pretrained(tmp_path / "with_head", mixed_precision="no")
+    assert loaded.model.config.error_head == head
+    torch.testing.assert_close(loaded(images, **call, **kw).depth_error, both.depth_error)
+    with pytest.raises(ValueError, match="rendered view"):
+        dataclasses.replace(
+            pipe.model.config, dit=dataclasses.replace(pipe.model.config.dit, camera_conditioning="rays")
+        )

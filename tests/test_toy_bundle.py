@@ -62,7 +62,10 @@ def _outputs(bundle) -> dict[str, np.ndarray]:
         "lvsm": LVSMMethod(lvsm),
         "reprojection": ReprojectionMethod(backbone, bf16=False),
     }
-    return {k: m.predict(sample, scale=scale, seed=0).depth.numpy() for k, m in methods.items()}
+    outputs = {k: m.predict(sample, scale=scale, seed=0) for k, m in methods.items()}
+    arrays = {k: out.depth.numpy() for k, out in outputs.items()}
+    arrays["z3d_expected_error"] = outputs["z3d"].expected_error.numpy()  # the shipped error head's
+    return arrays
 
 
 def test_bundled_weights_reproduce_reference_outputs(bundle):

@@ -178,3 +178,17 @@ def test_continued_and_three_quarter_runs_chain_their_stages(env: dict[str, str]
     assert all(
         "train_sigma_one_fraction=0.75" in c and "camera_conditioning=rays_render" in c for c in (q1, q2)
     )
+
+
+def test_error_head_step_fits_the_shipped_model_and_skips_a_finished_run(env: dict[str, str]) -> None:
+    result, calls = _run(env, "z3d_error_head")
+    assert result.returncode == 0, result.stderr
+    assert calls == [
+        f"train z3d-error --z3d {env['R']}/render_one75_1200_s2/model --data {env['D']} --val-data data/toy112_val "
+        f"--out {env['R']}/error_head_v1 --threads 2"
+    ]
+    model = Path(env["R"]) / "error_head_v1" / "model"
+    model.mkdir(parents=True)
+    (model / "config.json").write_text("{}")
+    result, again = _run(env, "z3d_error_head")
+    assert result.returncode == 0 and again == calls and "finished" in result.stdout

@@ -11,7 +11,8 @@ std of the `--uncertainty-samples` samples (the shipped uncertainty); that std r
 depth; the depth itself; the pixels no source sees (`target_pixels_seen`, from the GT); the pixels
 no source point of the 3DFM's depth landed on (the pipeline's `reprojected_depth`); the distance
 to the nearest pixel one landed on; the point estimate's log-depth gradient magnitude (its
-edges). Prints one JSON line: predictor -> [mean Spearman, targets].
+edges); the DPT head's inverse confidence; the log gap to the landed depth; with an error
+head, its expected error. Prints one JSON line: predictor -> [mean Spearman, targets].
 """
 
 from __future__ import annotations
@@ -57,9 +58,14 @@ def main() -> None:
                 "unseen": (~seen[v]).numpy()[keep].astype(np.float64),
                 "no source point": (~landed)[keep].astype(np.float64),
                 "|grad log depth|": np.hypot(gx, gy)[keep],
+                "1 / head confidence": 1.0 / pred.depth_conf[v].numpy()[keep],
             }
+            if pred.depth_error is not None:
+                predictors["the error head's expected error"] = pred.depth_error[v].numpy()[keep]
             if landed.any():
                 predictors["distance to a landed point"] = distance_transform_edt(~landed)[keep]
+                gap = (pred.depth[v] / pred.reprojected_depth[v].clamp_min(1e-6)).log().abs().numpy()
+                predictors["|log depth / landed depth|"] = np.where(landed, gap, 0.0)[keep]
             for name, x in predictors.items():
                 rho = spearman(x, err)
                 if np.isfinite(rho):

@@ -42,6 +42,7 @@ from z3d.geometry.rays import (
     reprojection_prior,
     warp_source_indices,
 )
+from z3d.heads.error import ErrorHead, ErrorHeadConfig
 from z3d.utils.shapes import check_shapes
 
 # The DPT taps other than ``target_tap`` when decoding: a tap fill (DECISIONS §2), or
@@ -86,6 +87,10 @@ class Z3DConfig:
             :func:`z3d.geometry.cameras.mirror_cam_from_world`), flipped back: a second 3DFM
             pass and, for the conditional mean, one more denoiser evaluation (an inference
             choice on a trained model, like ``fill``; off: the paper).
+        error_head: ``None`` (the paper), or a learnt per-pixel error scale of the conditional
+            mean (:class:`z3d.heads.error.ErrorHead`, trained after the denoiser on its frozen
+            outputs, :mod:`z3d.train.error_task`); read only with ``point_estimate=
+            "conditional_mean"`` and ``dit.camera_conditioning="rays_render"``.
     """
 
     backbone_arch: str = "vggt"
@@ -95,6 +100,7 @@ class Z3DConfig:
     seen_tolerance: float | None = None
     point_estimate: Z3DPointEstimate = "samples"
     mirror_average: bool = False
+    error_head: ErrorHeadConfig | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.mirror_average, bool):
@@ -113,6 +119,17 @@ class Z3DConfig:
                 f"Z3DConfig.fill 'rendered' needs dit.camera_conditioning 'rays_render' "
                 f"(got {self.dit.camera_conditioning!r}): only that model renders its target views"
             )
+        if self.error_head is not None:
+            if self.dit.camera_conditioning != "rays_render" and self.error_head.num_token_inputs == 2:
+                raise ValueError(
+                    "Z3DConfig.error_head: num_token_inputs 2 reads the rendered view's tokens, which "
+                    f"only dit.camera_conditioning 'rays_render' has (got {self.dit.camera_conditioning!r})"
+                )
+            if self.error_head.token_dim != self.dit.in_dim:
+                raise ValueError(
+                    f"Z3DConfig.error_head.token_dim {self.error_head.token_dim} != the denoiser's "
+                    f"token dim {self.dit.in_dim}"
+                )
 
 
 def source_depth_scale(depth: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -356,6 +373,12 @@ class Z3DModel(FrozenEncoderFlowModel):
                 f"Z3DConfig.dit.num_taps {config.dit.num_taps} != backbone taps {len(backbone.tap_layers)}"
             )
         super().__init__(config, backbone, token_dim=backbone.token_dim)
+        if config.error_head is not None and config.error_head.patch_size != backbone.patch_size:
+            raise ValueError(
+                f"Z3DConfig.error_head.patch_size {config.error_head.patch_size} != the backbone's "
+                f"patch size {backbone.patch_size}"
+            )
+        self.error_head = None if config.error_head is None else ErrorHead(config.error_head)
 
     @torch.no_grad()
     def camera_geometry(

@@ -50,6 +50,7 @@ from z3d.geometry.cameras import (
     validate_intrinsics,
 )
 from z3d.geometry.rays import reprojected_depth
+from z3d.heads.error import error_pixel_inputs
 from z3d.model import (
     Z3DConfig,
     Z3DModel,
@@ -116,12 +117,18 @@ class Z3DPrediction:
         reprojected_depth: the sources' 3DFM depth z-buffered into every target (the
             reprojection baseline's before its hole filling), 0 where no source point landed;
             with ``Z3DConfig.seen_tolerance`` the samples take it where they agree with it.
+        depth_error: with a ``Z3DConfig.error_head`` and the conditional mean, its learnt
+            expected absolute error ``b · d̂`` per pixel (caller's units; ``b`` the Laplace scale
+            of the log-depth error, :mod:`z3d.heads.error`), averaged over samples' noises and
+            with ``mirror_average`` over both passes; else None.
+        error_inputs: only with ``return_error_inputs=True``: what the error head reads, and
+            the decoded conditional mean it describes (for training it).
 
     Shapes:
         depth, depth_std, depth_conf, reprojected_depth [S_tgt, H, W]; depth_samples [N, S_tgt, H, W];
         targets_K [S_tgt, 3, 3]; targets_cam_from_world [S_tgt, 4, 4];
         source_depth, source_depth_conf [S_src, H, W]; source_cam_from_world [S_src, 4, 4];
-        source_K [S_src, 3, 3].
+        source_K [S_src, 3, 3]; depth_error [S_tgt, H, W].
     """
 
     depth: torch.Tensor
@@ -138,6 +145,27 @@ class Z3DPrediction:
     scale_source: ScaleSource
     image_size: tuple[int, int]
     reprojected_depth: torch.Tensor
+    depth_error: torch.Tensor | None = None
+    error_inputs: ErrorInputs | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class ErrorInputs:
+    """What :class:`z3d.heads.error.ErrorHead` reads for each target, from one noise's conditional mean.
+
+    Attributes:
+        tokens: the conditional mean's clean target-tap tokens, then (``"rays_render"``) the
+            rendered view's, both standardised.
+        pixels: :func:`z3d.heads.error.error_pixel_inputs` of that conditional mean.
+        depth: that conditional mean decoded, unsnapped, in the caller's units.
+
+    Shapes:
+        tokens 1 or 2 x [S_tgt, P, C]; pixels [S_tgt, 3, H, W]; depth [S_tgt, H, W].
+    """
+
+    tokens: list[torch.Tensor]
+    pixels: torch.Tensor
+    depth: torch.Tensor
 
 
 # -- preprocessing geometry -------------------------------------------------------------------
@@ -205,16 +233,20 @@ def preprocess_intrinsics(
 
 # -- weights ------------------------------------------------------------------------------------
 def _trainable_parts(model: Z3DModel) -> nn.Module:
-    return nn.ModuleDict({"denoiser": model.denoiser, "standardizer": model.standardizer})
+    parts = {"denoiser": model.denoiser, "standardizer": model.standardizer}
+    if model.error_head is not None:
+        parts["error_head"] = model.error_head
+    return nn.ModuleDict(parts)
 
 
 def z3d_state_dict(model: Z3DModel) -> dict[str, torch.Tensor]:
-    """The denoiser and standardiser tensors (``denoiser.*``, ``standardizer.*``), CPU, contiguous."""
+    """The denoiser and standardiser tensors (``denoiser.*``, ``standardizer.*``; ``error_head.*``
+    with a ``Z3DConfig.error_head``), CPU, contiguous."""
     return {k: v.detach().cpu().contiguous() for k, v in _trainable_parts(model).state_dict().items()}
 
 
 def load_z3d_weights(model: Z3DModel, path: str | Path) -> None:
-    """Strictly load ``denoiser.*`` + ``standardizer.*`` from a ``model.safetensors`` into ``model``."""
+    """Strictly load ``denoiser.*`` + ``standardizer.*`` (+ ``error_head.*``) from a ``model.safetensors``."""
     load_state_dict_into(_trainable_parts(model), read_state_dict(path), source=str(path))
 
 
@@ -534,6 +566,7 @@ class Z3DPipeline:
         progress: ProgressFn | None = None,
         fov_tolerance: float | None = FOV_TOLERANCE,
         point_estimate: Z3DPointEstimate | None = None,
+        return_error_inputs: bool = False,
     ) -> Z3DPrediction:
         """Synthesise depth at every target camera.
 
@@ -567,6 +600,8 @@ class Z3DPipeline:
                 ``pose12`` (it ignores target intrinsics); None skips the check.
             point_estimate: what ``depth`` is (``"samples"`` | ``"conditional_mean"``);
                 default the model's ``Z3DConfig.point_estimate``.
+            return_error_inputs: also return :class:`ErrorInputs` (the conditional mean's,
+                first noise, unmirrored pass), for training an error head.
 
         Returns:
             A :class:`Z3DPrediction`.
@@ -603,6 +638,7 @@ class Z3DPipeline:
             src_images, tgt_pose, K_out, src_pose, src_depth, metric_scale,
             num_steps=num_steps, num_samples=num_samples, seed=seed, solver=solver, names=names,
             progress=progress, fov_tolerance=fov_tolerance, point_estimate=point_estimate,
+            return_error_inputs=return_error_inputs,
         )  # fmt: skip
         if not self.model.config.mirror_average:
             return pred
@@ -619,7 +655,10 @@ class Z3DPipeline:
                 num_steps=1 if cm else num_steps, num_samples=1 if cm else num_samples, seed=seed,
                 solver=solver, names=names, fov_tolerance=fov_tolerance, point_estimate=point_estimate,
             )  # fmt: skip
-        return replace(pred, depth=0.5 * (pred.depth + mirrored.depth.flip(-1)))
+        error = None
+        if pred.depth_error is not None and mirrored.depth_error is not None:
+            error = 0.5 * (pred.depth_error + mirrored.depth_error.flip(-1))
+        return replace(pred, depth=0.5 * (pred.depth + mirrored.depth.flip(-1)), depth_error=error)
 
     def _run(
         self,
@@ -638,6 +677,7 @@ class Z3DPipeline:
         progress: ProgressFn | None = None,
         fov_tolerance: float | None = FOV_TOLERANCE,
         point_estimate: Z3DPointEstimate = "samples",
+        return_error_inputs: bool = False,
     ) -> Z3DPrediction:
         from z3d.diffusion.sampling import sample_tokens
 
@@ -692,8 +732,18 @@ class Z3DPipeline:
             render_tokens=None if rendered is None else rendered[backbone.target_tap],
         )  # fmt: skip  # [1, S_tgt, P, G_tgt], [1, S_src, P, G_src] (None for pose12)
         src_geo = None if src_geo is None else src_geo.to(device).expand(num_samples, *src_geo.shape[1:])
+        src_depth_3dfm = src_pred.depth.float().cpu()  # [1, S_src, H, W]
+        reprojected = reprojected_depth(
+            src_depth_3dfm / median_3dfm, cameras["K_src"], cameras["cam_from_world_src"], cameras["K_tgt"],
+            cameras["cam_from_world_tgt"], translation_scale=1.0 / pose_scale,
+        )[0] * float(pose_scale[0])  # fmt: skip  # [S_tgt, H, W], the caller's units
         group, depth_chunks, conf_chunks, mean_chunks = self.target_group_size, [], [], []
         with_mean = point_estimate == "conditional_mean"
+        error_head = model.error_head if with_mean else None
+        error_chunks, input_chunks = [], []
+        rendered_std = (
+            None if rendered is None else model.standardized_on_cpu(rendered[backbone.target_tap])[0]
+        )  # [S_tgt, P, C]
 
         def decode(tokens: torch.Tensor, rendered_taps: list[torch.Tensor] | None):
             """Standardised tokens ``[N, s, P, C]`` -> the frozen head's depth and confidence."""
@@ -732,7 +782,22 @@ class Z3DPipeline:
                 depth_chunks.append(decoded.depth.float().cpu() * scale)  # [N, s, H, W]
                 conf_chunks.append(decoded.conf.float().cpu())
                 if with_mean:
-                    mean_chunks.append(decode(x0_mean, rendered_chunk).depth.float().cpu() * scale)
+                    decoded_mean = decode(x0_mean, rendered_chunk)
+                    mean_chunks.append(decoded_mean.depth.float().cpu() * scale)
+            if with_mean and (error_head is not None or return_error_inputs):
+                tokens = [x0_mean.float().cpu()]  # [N, s, P, C]
+                if rendered_std is not None:
+                    tokens.append(rendered_std[start:stop].expand_as(tokens[0]))
+                pixels = error_pixel_inputs(
+                    mean_chunks[-1], decoded_mean.conf.float().cpu(), reprojected[start:stop]
+                )  # [N, s, 3, H, W]
+                if return_error_inputs:
+                    input_chunks.append(([t[0] for t in tokens], pixels[0], mean_chunks[-1][0]))
+                if error_head is not None:
+                    with timed("z3d/error_head"):
+                        used = tokens[: error_head.config.num_token_inputs]
+                        log_b = error_head([t.to(device) for t in used], pixels.to(device), grid=grid)
+                    error_chunks.append(log_b.float().cpu().exp() * mean_chunks[-1])  # [N, s, H, W]
             finite = torch.isfinite(depth_chunks[-1]).flatten(2).all(dim=2).all(dim=0)  # [s]
             if with_mean:
                 finite &= torch.isfinite(mean_chunks[-1]).flatten(2).all(dim=2).all(dim=0)
@@ -746,11 +811,6 @@ class Z3DPipeline:
                 progress(stop, S_tgt)
         samples = torch.cat(depth_chunks, dim=1)  # [N, S_tgt, H, W]
         conf = torch.cat(conf_chunks, dim=1)  # [N, S_tgt, H, W]
-        src_depth_3dfm = src_pred.depth.float().cpu()  # [1, S_src, H, W]
-        reprojected = reprojected_depth(
-            src_depth_3dfm / median_3dfm, cameras["K_src"], cameras["cam_from_world_src"], cameras["K_tgt"],
-            cameras["cam_from_world_tgt"], translation_scale=1.0 / pose_scale,
-        )[0] * float(pose_scale[0])  # fmt: skip  # [S_tgt, H, W], the caller's units
         tolerance = model.config.seen_tolerance
 
         def snap(depth: torch.Tensor) -> torch.Tensor:  # [N, S_tgt, H, W]
@@ -758,6 +818,15 @@ class Z3DPipeline:
 
         samples = snap(samples)
         means = snap(torch.cat(mean_chunks, dim=1)) if with_mean else samples  # [N, S_tgt, H, W]
+        error_inputs = None
+        if return_error_inputs:
+            if not input_chunks:
+                raise ValueError("return_error_inputs: needs point_estimate 'conditional_mean'")
+            error_inputs = ErrorInputs(
+                tokens=[torch.cat(parts, dim=0) for parts in zip(*(c[0] for c in input_chunks))],
+                pixels=torch.cat([c[1] for c in input_chunks]),
+                depth=torch.cat([c[2] for c in input_chunks]),
+            )  # fmt: skip
         return Z3DPrediction(
             depth=means.mean(dim=0),
             depth_std=samples.std(dim=0, correction=0) if num_samples > 1 else None,
@@ -773,6 +842,8 @@ class Z3DPipeline:
             scale_source=scale_source,
             image_size=(int(samples.shape[-2]), int(samples.shape[-1])),
             reprojected_depth=reprojected,
+            depth_error=torch.cat(error_chunks, dim=1).mean(dim=0) if error_chunks else None,
+            error_inputs=error_inputs,
         )
 
 

@@ -302,3 +302,33 @@ def test_point_estimate_option(setup, tmp_path):
     result = CliRunner().invoke(_app(), [*_args(setup, tmp_path / "bad"), "--point-estimate", "median"])
     assert result.exit_code != 0 and "--point-estimate:'median'" in _flat(result.output)
     assert not (tmp_path / "bad").exists()
+
+
+def test_a_model_with_an_error_head_writes_the_expected_error(setup, tmp_path):
+    import dataclasses
+
+    from z3d.heads.error import ErrorHeadConfig
+    from z3d.probes.error_task import with_error_head
+
+    torch.manual_seed(0)
+    backbone = VGGT(vggt_toy_config(embed_dim=32, depth=4, num_heads=2, img_size=56))
+    dit = dataclasses.replace(dit_tiny(64, depth=1, num_heads=2), camera_conditioning="rays_render")
+    config = Z3DConfig(backbone_arch="vggt_toy", dit=dit, point_estimate="conditional_mean")
+    plain = Z3DPipeline(Z3DModel(config, backbone), preprocess=PreprocessConfig(target_size=56))
+    with_error_head(plain, ErrorHeadConfig(token_dim=64, patch_size=14, hidden_dim=16)).save_pretrained(
+        tmp_path / "ckpt"
+    )
+    args = _args(setup, tmp_path / "out")
+    args[args.index("--checkpoint") + 1] = str(tmp_path / "ckpt")
+    result = CliRunner().invoke(_app(), args)
+    assert result.exit_code == 0, result.output
+    for row in json.loads((tmp_path / "out" / "predictions.json").read_text())["targets"]:
+        error = np.load(tmp_path / "out" / row["files"]["error_npy"])
+        depth = np.load(tmp_path / "out" / row["files"]["depth_npy"])
+        assert (
+            error.shape == depth.shape
+            and (error > 0).all()
+            and (tmp_path / "out" / row["files"]["error_png"]).is_file()
+        )
+        np.testing.assert_allclose(error, np.exp(-2.0) * depth, rtol=1e-5)  # the head's constant start
+        assert row["mean_expected_error"] == pytest.approx(float(error.mean()), rel=1e-5)

@@ -86,6 +86,35 @@ def test_report_measures_everything(eval_world, conditioning):
     assert "Z3D / oracle: train / held-out" in table
 
 
+def test_uncertainty_row_scores_the_error_head_beside_the_std(eval_world):
+    import dataclasses
+
+    from z3d.eval.diagnostics import uncertainty
+    from z3d.heads.error import ErrorHeadConfig
+    from z3d.probes.error_task import with_error_head
+
+    plain = tiny_pipeline(camera_conditioning="rays_render")
+    plain.model.config = dataclasses.replace(plain.model.config, point_estimate="conditional_mean")
+    samples = list(iter_samples(eval_world, EvalConfig(protocol="1to1", split="test", max_per_scene=1)))[:2]
+    config = DiagnosticsConfig(**SMALL)
+    assert uncertainty(plain, samples, config)["spearman_learnt_error"] is None
+    pipe = with_error_head(plain, ErrorHeadConfig(token_dim=64, patch_size=14, hidden_dim=16))
+    with torch.no_grad():
+        for p in pipe.model.error_head.conv2.parameters():
+            p.normal_(generator=torch.Generator().manual_seed(0))
+    row = uncertainty(pipe, samples, config)
+    assert -1.0 <= row["spearman_learnt_error"] <= 1.0
+    assert row["spearman_std_error"] == uncertainty(plain, samples, config)["spearman_std_error"]
+    report = {"config": {"protocol": "1to1", "split": "test", "samples": 2, "conditioning": "rays_render",
+                         "uncertainty_samples": 2}, "uncertainty": row, "steps": [], "sigma_bands": [],
+              "identity": {"z3d_abs_rel": 1.0, "oracle_abs_rel": 1.0, "ratio": 1.0},
+              "fit": {k: 1.0 for k in ("train_abs_rel", "held_out_abs_rel", "train_oracle_abs_rel",
+                                       "held_out_oracle_abs_rel", "train_reprojection_abs_rel",
+                                       "held_out_reprojection_abs_rel", "train_oracle_ratio",
+                                       "held_out_oracle_ratio")}}  # fmt: skip
+    assert "the error head's expected abs error" in diagnostics_markdown(report)
+
+
 def test_config_errors():
     with pytest.raises(ValueError, match="uncertainty_samples"):
         DiagnosticsConfig(uncertainty_samples=1)

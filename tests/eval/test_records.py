@@ -22,6 +22,7 @@ def _record(num_targets: int = 2, H: int = 6, W: int = 5) -> PredictionRecord:
         cam_from_world=np.tile(np.eye(4, dtype=np.float32), (num_targets, 1, 1)),
         depth={"Z3D": depth + 0.1, "LVSM+3DFM": depth * 1.1, "3DFM oracle": depth},
         std={"Z3D": np.full_like(depth, 0.05)},
+        expected_error={"Z3D": np.full_like(depth, 0.07)},
         rgb={"LVSM+3DFM": rng.random((num_targets, 3, H, W)).astype(np.float32)},
         meta={"sample_id": "co3d/apple/12", "num_sources": 1},
     )
@@ -40,7 +41,7 @@ def test_roundtrip(num_targets, tmp_path):
     for f in ("source_images", "target_images", "gt_depth", "gt_valid", "K", "cam_from_world"):
         np.testing.assert_array_equal(getattr(back, f), getattr(record, f), err_msg=f)
     assert back.gt_valid.dtype == bool
-    for group in ("depth", "std", "rgb"):
+    for group in ("depth", "std", "expected_error", "rgb"):
         ours, theirs = getattr(back, group), getattr(record, group)
         assert sorted(ours) == sorted(theirs), group
         for name in theirs:

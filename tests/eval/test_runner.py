@@ -243,3 +243,20 @@ def test_mirror_averaged_baseline_is_the_mean_with_its_mirrored_prediction_flipp
         build_methods(sources, names=(Z3D, DD), mirror_average=(Z3D,))
     with pytest.raises(ValueError, match="not among the methods"):
         build_methods(sources, names=(REPROJECTION,), mirror_average=(DD,))
+
+
+def test_a_learnt_expected_error_is_recorded_in_the_aligned_units(eval_world, tmp_path):
+    """MethodOutput.expected_error -> experr__<m>, scaled by the view's alignment scale (as std__<m>)."""
+    from z3d.eval.methods import MethodOutput
+
+    class Doubled:  # twice the GT: the alignment scale is 1/2
+        name, is_oracle, solver = "doubled", False, None
+
+        def predict(self, sample, *, scale, seed):
+            depth = torch.where(sample.targets.valid, 2.0 * sample.targets.depth, torch.ones(()))
+            return MethodOutput(depth=depth, expected_error=torch.full_like(depth, 0.4))
+
+    evaluate([Doubled()], eval_world, tmp_path, config=_config(max_per_bucket=1))
+    record = load_record(sorted((tmp_path / "predictions").glob("*.npz"))[0])
+    valid = record.gt_valid
+    assert abs(float(record.expected_error["doubled"][valid].mean()) - 0.2) < 0.02

@@ -61,6 +61,10 @@ EXAMPLES: dict[str, str] = {
     "probe ldi": "z3d probe ldi --backbone src/z3d/assets/toy/backbone --data data/toy112 --out runs/ldi",
     "train backbone": "z3d train backbone --data data/toy112 --out runs/backbone_toy",
     "train backbone-export": "z3d train backbone-export --run runs/backbone_toy --step 1000 --out runs/backbone_toy/model_1000",
+    "train z3d-error": (
+        "z3d train z3d-error --z3d runs/z3d_s2/model --data data/toy112 --val-data data/toy112_val "
+        "--out runs/z3d_error"
+    ),
     "train z3d-export": "z3d train z3d-export --run runs/z3d_s1 --step 1000 --out runs/z3d_s1/model_1000",
     "train dd": "z3d train dd --data data/toy112 --backbone data/checkpoints/backbone_toy_v2 --out runs/dd_toy",
     "train lvsm": "z3d train lvsm --data data/toy112 --out runs/lvsm_toy",

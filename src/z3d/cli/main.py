@@ -58,6 +58,7 @@ app.command("view")(view.view)
 # `z3d train backbone | z3d | dd | lvsm`: one group, one loop.
 train.app.command("z3d")(train_z3d.z3d_command)
 train.app.command("z3d-export")(train_z3d.z3d_export_command)
+train.app.command("z3d-error")(train_z3d.z3d_error_command)
 train.app.command("dd")(train_baselines.dd_command)
 train.app.command("lvsm")(train_baselines.lvsm_command)
 app.add_typer(train.app, name="train")

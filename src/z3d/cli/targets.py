@@ -392,6 +392,15 @@ def write_outputs(
             np.save(directory / files["std_npy"], std)
             Image.fromarray(colorize(std, valid=valid)).save(directory / files["std_png"])
             row["mean_std"] = float(std[valid].mean()) if valid.any() else float("nan")
+        if prediction.depth_error is not None:  # the error head's expected |error|, in depth units
+            error = prediction.depth_error[idx].numpy().astype(np.float32)
+            files["error_npy"], files["error_png"] = (
+                f"{name}_expected_error.npy",
+                f"{name}_expected_error.png",
+            )
+            np.save(directory / files["error_npy"], error)
+            Image.fromarray(colorize(error, valid=valid)).save(directory / files["error_png"])
+            row["mean_expected_error"] = float(error[valid].mean()) if valid.any() else float("nan")
         world_from_cam = invert_rigid(prediction.targets_cam_from_world[idx].double())
         points = unproject_depth(
             torch.from_numpy(depth).double(),

@@ -1,4 +1,4 @@
-"""``z3d train z3d``, ``z3d train z3d-export`` and ``z3d features``: Z3D training, a
+"""``z3d train z3d``, ``z3d train z3d-export``, ``z3d train z3d-error`` and ``z3d features``: Z3D training, a
 checkpoint's export and the training's feature cache.
 
 The run's configuration is one :class:`~z3d.train.z3d_task.Z3DTrainConfig`, built in
@@ -298,3 +298,37 @@ def features_command(
 
 if __name__ == "__main__":  # `accelerate launch -m z3d.cli.train_z3d ...` (and `python -m ...`)
     typer.run(z3d_command)
+
+
+def z3d_error_command(
+    z3d: str = typer.Option(..., "--z3d", help="a trained Z3D pipeline directory or bundled name (toy)"),
+    data: Path = typer.Option(..., "--data", help="dataset root whose training split the head is fitted on"),
+    out: Path = typer.Option(..., "--out", help="run directory: cached examples, history, model/"),
+    val_data: Path | None = typer.Option(
+        None, "--val-data", help="dataset root whose test split scores it (1->1): NLL and Spearman"
+    ),
+    overrides: list[str] | None = typer.Option(
+        None, "--set", help="ErrorTrainConfig field=value (repeatable), e.g. steps=3000"
+    ),
+    overwrite: bool = typer.Option(False, "--overwrite", help="start over in a directory of another run"),
+    threads: int | None = typer.Option(None, "--threads", min=1, help="torch CPU threads"),
+) -> None:
+    """Fit Z3D's error head (a learnt per-pixel error scale) on a trained model's frozen outputs.
+
+    The examples are cached in OUT/examples; rerunning the same run reuses them. OUT/model is the
+    pipeline with the head (its depth unchanged; `depth_error` added).
+    """
+    from z3d.cli.train import apply_overrides as apply_dotted
+    from z3d.probes.error_task import ErrorTrainConfig, load_error_train_config, run_error_training
+    from z3d.utils.config import config_to_dict
+    from z3d.utils.runtime import RuntimeConfig, setup_runtime
+
+    try:
+        tree = apply_dotted(config_to_dict(ErrorTrainConfig()), list(overrides or []))
+        config = load_error_train_config(tree, where="--set")
+        setup_runtime(RuntimeConfig(seed=config.seed, num_threads=threads))
+        model_dir = run_error_training(z3d, data, out, config=config, val_data=val_data, overwrite=overwrite)
+    except (ValueError, FileNotFoundError) as err:
+        typer.echo(f"z3d train z3d-error: {err}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(f"model: {model_dir}")

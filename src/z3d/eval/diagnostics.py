@@ -14,7 +14,8 @@ Five measurements on mined samples of a dataset (``z3d analyze z3d``):
 * **steps** — AbsRel and depth-gradient W1 against the number of Euler steps; a model that
   regresses the conditional mean scores the same at 1 step as at 50.
 * **uncertainty** — Spearman correlation, over the valid pixels of each target, between the
-  per-pixel std of several samples and the |error| of their mean, averaged over samples.
+  per-pixel std of several samples and the |error| of their mean, averaged over samples; with
+  an error head (``Z3DConfig.error_head``), the same for its learnt expected error.
 
 AbsRel and gradient W1 are those of the evaluation runner (:func:`z3d.eval.runner.score_prediction`,
 per-view alignment as in the tables), so the numbers compare with ``z3d eval``'s.
@@ -274,15 +275,24 @@ def view_errors(sample: Z3DSample, pred) -> Iterator[tuple[int, torch.Tensor, np
 def uncertainty(pipeline: Z3DPipeline, samples, config: DiagnosticsConfig) -> dict[str, Any]:
     """Spearman(std, |error|) over each target's valid pixels, averaged over targets.
 
-    The error is the model's point estimate's (``Z3DConfig.point_estimate``); the std the samples'.
+    The error is the model's point estimate's (``Z3DConfig.point_estimate``); the std the samples';
+    ``spearman_learnt_error`` the same for the error head's ``depth_error`` (None without one).
     """
-    rhos = []
+    rhos, learnt = [], []
     for s, pred in _uncertainty_predictions(pipeline, samples, config):
         for v, valid, err in view_errors(s, pred):
             rho = spearman(pred.depth_std[v][valid].numpy(), err)
             if np.isfinite(rho):
                 rhos.append(rho)
-    return {"spearman_std_error": float(np.mean(rhos)) if rhos else None, "targets": len(rhos)}
+            if pred.depth_error is not None:
+                rho = spearman(pred.depth_error[v][valid].numpy(), err)
+                if np.isfinite(rho):
+                    learnt.append(rho)
+    return {
+        "spearman_std_error": float(np.mean(rhos)) if rhos else None,
+        "spearman_learnt_error": float(np.mean(learnt)) if learnt else None,
+        "targets": len(rhos),
+    }
 
 
 @torch.no_grad()
@@ -376,6 +386,13 @@ def diagnostics_markdown(report: dict[str, Any]) -> str:
         f"{f(fit_['train_oracle_ratio'])} / {f(fit_['held_out_oracle_ratio'])} |",
         f"| Spearman(per-pixel std of {report['config']['uncertainty_samples']} samples, abs error) "
         f"| {f(unc['spearman_std_error'])} |",
+        *(
+            [
+                f"| Spearman(the error head's expected abs error, abs error) | {f(unc['spearman_learnt_error'])} |"
+            ]
+            if unc.get("spearman_learnt_error") is not None
+            else []
+        ),
         "",
         "| Euler steps | AbsRel | gradient W1 |",
         "|---|---|---|",

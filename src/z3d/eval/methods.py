@@ -80,15 +80,19 @@ class MethodOutput:
         samples: every sample, when the method drew several (else None).
         rgb: images the method synthesised on the way (LVSM), else None.
         observed: pixels seen by a source (reprojection), else None.
+        expected_error: a learnt expected |error| per pixel in the depth's units (Z3D with an
+            error head: ``Z3DPrediction.depth_error``), else None.
 
     Shapes:
-        depth [S_tgt, H, W]; samples [N, S_tgt, H, W]; rgb [S_tgt, 3, H, W]; observed [S_tgt, H, W].
+        depth [S_tgt, H, W]; samples [N, S_tgt, H, W]; rgb [S_tgt, 3, H, W]; observed,
+        expected_error [S_tgt, H, W].
     """
 
     depth: torch.Tensor
     samples: torch.Tensor | None = None
     rgb: torch.Tensor | None = None
     observed: torch.Tensor | None = None
+    expected_error: torch.Tensor | None = None
 
 
 class EvalMethod(Protocol):
@@ -195,7 +199,7 @@ class Z3DMethod:
             point_estimate=self.point_estimate,
         )
         samples = pred.depth_samples if self.num_samples > 1 else None
-        return MethodOutput(depth=pred.depth, samples=samples)
+        return MethodOutput(depth=pred.depth, samples=samples, expected_error=pred.depth_error)
 
 
 class DepthDiffusionMethod:

@@ -14,6 +14,8 @@ Keys of the file (all numpy arrays; ``<m>`` a method name such as ``Z3D``):
   depth metrics (DECISIONS §13), so it is in GT units;
 - ``std__<m>`` [S_tgt, H, W] float32 (optional): the per-pixel std over several samples,
   scaled by the same alignment;
+- ``experr__<m>`` [S_tgt, H, W] float32 (optional): the method's learnt expected |error| per
+  pixel (Z3D's error head, ``Z3DPrediction.depth_error``), scaled by the same alignment;
 - ``rgb__<m>`` [S_tgt, 3, H, W] float32 (optional): an image the method synthesised (LVSM);
 - ``meta_json``: a 0-d string array with the sample's metadata as JSON.
 """
@@ -31,7 +33,7 @@ from z3d.utils.io import atomic_path
 
 __all__ = ["PredictionRecord", "load_record", "save_record"]
 
-_PRED, _STD, _RGB = "pred__", "std__", "rgb__"
+_PRED, _STD, _EXPERR, _RGB = "pred__", "std__", "experr__", "rgb__"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -41,7 +43,7 @@ class PredictionRecord:
     Shapes:
         source_images [S_src, 3, H, W]; target_images [S_tgt, 3, H, W]; gt_depth, gt_valid
         [S_tgt, H, W]; K [S_tgt, 3, 3]; cam_from_world [S_tgt, 4, 4]; each of ``depth``,
-        ``std`` [S_tgt, H, W]; each of ``rgb`` [S_tgt, 3, H, W].
+        ``std``, ``expected_error`` [S_tgt, H, W]; each of ``rgb`` [S_tgt, 3, H, W].
     """
 
     source_images: np.ndarray
@@ -52,6 +54,7 @@ class PredictionRecord:
     cam_from_world: np.ndarray
     depth: dict[str, np.ndarray]
     std: dict[str, np.ndarray] = field(default_factory=dict)
+    expected_error: dict[str, np.ndarray] = field(default_factory=dict)
     rgb: dict[str, np.ndarray] = field(default_factory=dict)
     meta: dict[str, Any] = field(default_factory=dict)
 
@@ -76,7 +79,8 @@ def save_record(path: str | Path, record: PredictionRecord) -> Path:
         "cam_from_world": record.cam_from_world.astype(np.float32),
         "meta_json": np.array(json.dumps(record.meta, default=str)),
     }
-    for prefix, group in ((_PRED, record.depth), (_STD, record.std), (_RGB, record.rgb)):
+    groups = ((_PRED, record.depth), (_STD, record.std), (_EXPERR, record.expected_error), (_RGB, record.rgb))
+    for prefix, group in groups:
         for name, value in group.items():
             if "__" in name:
                 raise ValueError(f"record method name {name!r}: must not contain '__'")
@@ -101,7 +105,7 @@ def load_record(path: str | Path) -> PredictionRecord:
         missing = [k for k in required if k not in keys]
         if missing:
             raise ValueError(f"{path}: missing keys {missing}")
-        groups: dict[str, dict[str, np.ndarray]] = {_PRED: {}, _STD: {}, _RGB: {}}
+        groups: dict[str, dict[str, np.ndarray]] = {_PRED: {}, _STD: {}, _EXPERR: {}, _RGB: {}}
         for key in sorted(keys):
             for prefix, group in groups.items():
                 if key.startswith(prefix):
@@ -113,6 +117,7 @@ def load_record(path: str | Path) -> PredictionRecord:
             **{k: data[k] for k in required},
             depth=groups[_PRED],
             std=groups[_STD],
+            expected_error=groups[_EXPERR],
             rgb=groups[_RGB],
             meta=meta,
         )

@@ -364,12 +364,14 @@ def _to_numpy(x: torch.Tensor) -> np.ndarray:
 
 
 def _record(sample: Z3DSample, sid: str, bucket: str, gt, outputs: dict[str, tuple[MethodOutput, Any]]):
-    depth, std, rgb = {}, {}, {}
+    depth, std, expected, rgb = {}, {}, {}, {}
     for name, (output, aligned, scales) in outputs.items():
         depth[name] = _to_numpy(aligned)
         if output.samples is not None:  # the spread of the samples, in the aligned units
             spread = output.samples.double().std(0, correction=0)  # [S_tgt, H, W]
             std[name] = _to_numpy(spread * scales.abs()[:, None, None])
+        if output.expected_error is not None:  # likewise
+            expected[name] = _to_numpy(output.expected_error.double() * scales.abs()[:, None, None])
         if output.rgb is not None:
             rgb[name] = _to_numpy(output.rgb)
     meta = {**dict(sample.meta), "sample_id": sid, "bucket": bucket}
@@ -382,6 +384,7 @@ def _record(sample: Z3DSample, sid: str, bucket: str, gt, outputs: dict[str, tup
         cam_from_world=_to_numpy(sample.targets.cam_from_world),
         depth=depth,
         std=std,
+        expected_error=expected,
         rgb=rgb,
         meta=meta,
     )

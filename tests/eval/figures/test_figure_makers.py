@@ -133,3 +133,13 @@ def test_panel_grid_places_square_panels_without_overlap():
         assert grid.colorbars[r, 0].get_position().x1 < grid.panels[r, 2].get_position().x0
     with pytest.raises(ValueError, match="panel_grid"):
         panel_grid(fig, row_labels=[], groups=[2])
+
+
+def test_uncertainty_map_adds_the_learnt_expected_error_when_every_row_has_it(records, tmp_path):
+    learnt = [
+        dataclasses.replace(r, expected_error={"Z3D": np.full_like(r.std["Z3D"], 0.03)}) for r in records
+    ]
+    out = uncertainty_map(learnt, tmp_path / "u.png", panel_size=PANEL, dpi=DPI)
+    assert _png_size(out) == (6 * 50, 2 * 50)
+    plain = uncertainty_map([learnt[0], records[1]], tmp_path / "p.png", panel_size=PANEL, dpi=DPI)
+    assert _png_size(plain) == (5 * 50, 2 * 50)  # one row without it: the five panels

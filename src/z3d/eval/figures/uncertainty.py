@@ -1,4 +1,4 @@
-"""Uncertainty figure: a sampling method's mean depth, its per-pixel std and its actual error."""
+"""Uncertainty figure: a sampling method's mean depth, its per-pixel std (and learnt expected error) and its actual error."""
 
 from __future__ import annotations
 
@@ -40,10 +40,12 @@ def uncertainty_map(
 ) -> Path:
     """Per row: target RGB, GT depth, ``method``'s mean depth, its std, and its ``|error|``.
 
-    Only records holding both ``pred__<method>`` and ``std__<method>`` are drawn. GT and mean
-    share the row's GT 2–98 % depth range; std and ``|mean - GT|`` share one scale, ``[0, p98]``
-    of both pooled over the row's valid GT pixels, so a calibrated std looks like the error.
-    Pixels without GT are black.
+    Only records holding both ``pred__<method>`` and ``std__<method>`` are drawn. When every
+    drawn record also holds ``experr__<method>`` (Z3D's error head), its expected |error| is a
+    panel between the std and the error. GT and mean share the row's GT 2–98 % depth range; std,
+    expected error and ``|mean - GT|`` share one scale, ``[0, p98]`` of std and error pooled over
+    the row's valid GT pixels, so a calibrated std looks like the error. Pixels without GT are
+    black.
 
     Args:
         records: Saved predictions.
@@ -57,7 +59,8 @@ def uncertainty_map(
         dpi: PNG resolution.
 
     Returns:
-        ``path``; the PNG is ``5 * panel_size * dpi`` by ``rows * panel_size * dpi`` pixels.
+        ``path``; the PNG is ``5 * panel_size * dpi`` (6 with the expected error) by
+        ``rows * panel_size * dpi`` pixels.
 
     Raises:
         ValueError: with no record, or when no record has ``std__<method>``.
@@ -75,12 +78,22 @@ def uncertainty_map(
             f"(records carry a std for: {carried or 'no method'})"
         )
     rows = select_rows(with_std, max_rows=max_rows, targets=targets)
-    fig = new_figure(num_rows=len(rows), num_cols=5, panel_size=panel_size, dpi=dpi)
-    # target, GT, mean | colorbar | std, error | colorbar
-    grid = panel_grid(fig, row_labels=[row_label(record, k) for record, k in rows], groups=[3, 2])
+    learnt = all(method in record.expected_error for record, _ in rows)
+    spread = 3 if learnt else 2
+    fig = new_figure(num_rows=len(rows), num_cols=3 + spread, panel_size=panel_size, dpi=dpi)
+    # target, GT, mean | colorbar | std, (expected error,) error | colorbar
+    grid = panel_grid(fig, row_labels=[row_label(record, k) for record, k in rows], groups=[3, spread])
     axes = grid.panels
+    names = (
+        "target",
+        "GT",
+        f"{method} mean",
+        f"{method} std",
+        *(("expected |error|",) if learnt else ()),
+        "|error|",
+    )
     for r, (record, k) in enumerate(rows):
-        titles = ("target", "GT", f"{method} mean", f"{method} std", "|error|") if r == 0 else (None,) * 5
+        titles = names if r == 0 else (None,) * len(names)
         gt, mean, std = record.gt_depth[k], record.depth[method][k], record.std[method][k]  # [H, W] each
         gt_ok = valid_depth(gt, record.gt_valid[k])  # [H, W]
         pred_ok = gt_ok & valid_depth(mean)
@@ -92,8 +105,12 @@ def uncertainty_map(
         depth_image = show_map(axes[r, 1], gt, gt_ok, vmin=vmin, vmax=vmax, cmap=cmap, title=titles[1])
         show_map(axes[r, 2], mean, pred_ok, vmin=vmin, vmax=vmax, cmap=cmap, title=titles[2])
         show_map(axes[r, 3], std, std_ok, vmin=0.0, vmax=spread_max, cmap=std_cmap, title=titles[3])
+        if learnt:
+            expected = record.expected_error[method][k]  # [H, W]
+            ok = gt_ok & np.isfinite(expected)
+            show_map(axes[r, 4], expected, ok, vmin=0.0, vmax=spread_max, cmap=std_cmap, title=titles[4])
         spread_image = show_map(
-            axes[r, 4], error, pred_ok, vmin=0.0, vmax=spread_max, cmap=std_cmap, title=titles[4]
+            axes[r, -1], error, pred_ok, vmin=0.0, vmax=spread_max, cmap=std_cmap, title=titles[-1]
         )
         add_colorbar(fig, depth_image, grid.colorbars[r, 0])
         add_colorbar(fig, spread_image, grid.colorbars[r, 1])

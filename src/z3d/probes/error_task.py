@@ -1,0 +1,388 @@
+"""Training Z3D's error head on its frozen outputs (``z3d train z3d-error``).
+
+The denoiser is trained and frozen; :class:`z3d.heads.error.ErrorHead` learns, from what the
+pipeline had and made for a target, the scale ``b`` of a Laplace law of the conditional mean's
+log-depth error against the ground truth. Like a probe it reads a frozen model and is fitted on
+the training rooms:
+
+1. :func:`collect_error_examples` runs the pipeline (the conditional mean, one Euler step, the
+   unmirrored pass, in the GT's units as ``z3d eval`` hands them over) on a split's mined
+   sequences and keeps, per target view, the head's inputs (:class:`z3d.pipeline.ErrorInputs`)
+   and the residual ``log d̂ − log d`` on the GT-valid pixels.
+2. :func:`train_error_head` fits the head by :func:`error_head_loss` (the Laplace NLL of the
+   pattern of ``b`` within each view, plus a little of the plain NLL for its level; AdamW,
+   cosine decay, batches of views).
+3. :func:`run_error_training` does both in a run directory (examples cached there, so a rerun
+   of the same run reuses them) and writes the pipeline with the head beside its unchanged
+   denoiser (``model/``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from scipy.stats import spearmanr
+
+from z3d.eval.runner import EvalConfig, iter_samples, sample_seed
+from z3d.heads.error import ErrorHead, ErrorHeadConfig, laplace_nll
+from z3d.model import Z3DModel, source_depth_scale
+from z3d.pipeline import Z3DPipeline
+from z3d.utils.config import config_from_dict, config_to_dict
+from z3d.utils.io import atomic_path, read_json_object, write_json_atomic
+
+__all__ = [
+    "ErrorTrainConfig",
+    "error_head_loss",
+    "collect_error_examples",
+    "error_spearman",
+    "run_error_training",
+    "train_error_head",
+    "with_error_head",
+]
+
+RUN_CONFIG_NAME = "error_run.json"
+EXAMPLE_KEYS = ("tokens", "rendered", "pixels", "depth", "residual", "valid")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ErrorTrainConfig:
+    """How the error head is fitted.
+
+    Attributes:
+        protocols: the settings whose training samples it sees (``1to1``, ``2to4``).
+        split: the split of the dataset it is trained on.
+        max_per_scene: mined sequences per scene and protocol.
+        val_max_per_scene: the same on the validation data (``--val-data``).
+        steps / batch_size / lr / weight_decay / seed: AdamW over batches of target views,
+            the learning rate decayed by a cosine to 0.
+        level_weight: the loss is the NLL with each view's level free (``laplace_nll(...,
+            free_level=True)``: the pattern of ``b`` within a view) plus this weight times the
+            plain NLL (its level, so that ``b · d̂`` stays an expected error).
+        hidden_dim / token_kernel / feature_channels / conv_channels / num_token_inputs: the head
+            (:class:`z3d.heads.error.ErrorHeadConfig`).
+    """
+
+    protocols: tuple[str, ...] = ("1to1", "2to4")
+    split: str = "train"
+    max_per_scene: int = 4
+    val_max_per_scene: int = 2
+    steps: int = 1500
+    batch_size: int = 16
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    seed: int = 0
+    level_weight: float = 0.1
+    hidden_dim: int = 128
+    token_kernel: int = 1
+    feature_channels: int = 4
+    conv_channels: int = 16
+    num_token_inputs: int = 2
+
+
+def with_error_head(pipeline: Z3DPipeline, head: ErrorHeadConfig, *, seed: int = 0) -> Z3DPipeline:
+    """A copy of ``pipeline`` whose model carries a fresh error head (initialised from ``seed``;
+    the backbone, denoiser and statistics shared)."""
+    old = pipeline.model
+    config = replace(old.config, error_head=head)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = Z3DModel(config, old.backbone)
+    model.denoiser, model.standardizer = old.denoiser, old.standardizer
+    return Z3DPipeline(
+        model, preprocess=pipeline.preprocess, mixed_precision=pipeline.mixed_precision,
+        metadata=dict(pipeline.metadata),
+    )  # fmt: skip
+
+
+@torch.no_grad()
+def collect_error_examples(
+    pipeline: Z3DPipeline,
+    root: str | Path,
+    *,
+    protocol: str,
+    split: str,
+    max_per_scene: int,
+    seed: int = 0,
+    progress: Callable[[int], None] | None = None,
+) -> dict[str, torch.Tensor]:
+    """The head's inputs and the conditional mean's log residual for every target view of a split.
+
+    Returns:
+        ``tokens``, ``rendered`` [V, P, C] (float16; ``rendered`` zeros without a rendered
+        view), ``pixels`` [V, 3, H, W] (float16), ``depth`` [V, H, W] (the conditional mean,
+        GT units), ``residual`` [V, H, W] (``log d̂ − log d``, 0 off the valid pixels),
+        ``valid`` [V, H, W] (bool).
+    """
+    saved = pipeline.model.config
+    # the unmirrored pass is what the head describes
+    pipeline.model.config = replace(saved, mirror_average=False, point_estimate="conditional_mean")
+    try:
+        return _collect(
+            pipeline,
+            root,
+            protocol=protocol,
+            split=split,
+            max_per_scene=max_per_scene,
+            seed=seed,
+            progress=progress,
+        )
+    finally:
+        pipeline.model.config = saved
+
+
+def _collect(pipeline, root, *, protocol, split, max_per_scene, seed, progress):
+    parts: dict[str, list[torch.Tensor]] = {k: [] for k in EXAMPLE_KEYS}
+    plan = EvalConfig(protocol=protocol, split=split, max_per_scene=max_per_scene)
+    for count, (sid, sample) in enumerate(iter_samples(root, plan), start=1):
+        src, tgt = sample.sources, sample.targets
+        scale = float(source_depth_scale(src.depth[None], src.valid[None])[0])
+        pred = pipeline(
+            src.images, targets_cam_from_world=tgt.cam_from_world, targets_K=tgt.K,
+            source_cam_from_world=src.cam_from_world, metric_scale=scale, num_steps=1,
+            seed=sample_seed(seed, sid), fov_tolerance=None, return_error_inputs=True,
+        )  # fmt: skip
+        inputs = pred.error_inputs
+        valid = tgt.valid & (tgt.depth > 0) & torch.isfinite(inputs.depth) & (inputs.depth > 0)
+        residual = inputs.depth.clamp_min(1e-6).log() - tgt.depth.clamp_min(1e-6).log()
+        parts["tokens"].append(inputs.tokens[0].half())
+        rendered = inputs.tokens[1] if len(inputs.tokens) > 1 else torch.zeros_like(inputs.tokens[0])
+        parts["rendered"].append(rendered.half())
+        parts["pixels"].append(inputs.pixels.half())
+        parts["depth"].append(inputs.depth.float())
+        parts["residual"].append(torch.where(valid, residual, torch.zeros_like(residual)).float())
+        parts["valid"].append(valid)
+        if progress is not None:
+            progress(count)
+    if not parts["tokens"]:
+        raise ValueError(f"{root}: no {protocol} samples in split {split!r}")
+    return {k: torch.cat(v) for k, v in parts.items()}
+
+
+def _head_inputs(head: ErrorHead, examples: dict[str, torch.Tensor], index: torch.Tensor):
+    tokens = [examples["tokens"][index].float()[None], examples["rendered"][index].float()[None]]
+    return tokens[: head.config.num_token_inputs], examples["pixels"][index].float()[None]
+
+
+def _grid(head: ErrorHead, examples: dict[str, torch.Tensor]) -> tuple[int, int]:
+    H, W = examples["pixels"].shape[-2:]
+    return H // head.config.patch_size, W // head.config.patch_size
+
+
+@torch.no_grad()
+def predict_log_scale(
+    head: ErrorHead, examples: dict[str, torch.Tensor], *, batch_size: int = 64
+) -> torch.Tensor:
+    """The head's ``log b`` of every example view; ``[V, H, W]``."""
+    head.eval()
+    out = []
+    for start in range(0, examples["tokens"].shape[0], batch_size):
+        index = torch.arange(start, min(start + batch_size, examples["tokens"].shape[0]))
+        tokens, pixels = _head_inputs(head, examples, index)
+        out.append(head(tokens, pixels, grid=_grid(head, examples))[0])
+    return torch.cat(out)
+
+
+def error_spearman(log_b: torch.Tensor, examples: dict[str, torch.Tensor]) -> float:
+    """Spearman of the expected |error| ``b · d̂`` with the |error| ``|d̂ − d|``, per view, averaged.
+
+    The diagnostics' uncertainty measure (``z3d analyze z3d``), on the examples' views.
+    """
+    rhos = []
+    for v in range(log_b.shape[0]):
+        valid = examples["valid"][v]
+        if int(valid.sum()) < 3:
+            continue
+        depth = examples["depth"][v][valid]
+        gt = depth / examples["residual"][v][valid].exp()
+        expected = (log_b[v][valid].exp() * depth).numpy()
+        rho = spearmanr(expected, (depth - gt).abs().numpy()).statistic
+        if np.isfinite(rho):
+            rhos.append(float(rho))
+    return float(np.mean(rhos)) if rhos else float("nan")
+
+
+def error_head_loss(
+    log_b: torch.Tensor, residual: torch.Tensor, valid: torch.Tensor, *, config: ErrorTrainConfig
+) -> torch.Tensor:
+    """The training loss: the free-level NLL plus ``config.level_weight`` times the plain one."""
+    pattern = laplace_nll(log_b, residual, valid, free_level=True)
+    return pattern + config.level_weight * laplace_nll(log_b, residual, valid)
+
+
+def train_error_head(
+    head: ErrorHead,
+    examples: dict[str, torch.Tensor],
+    *,
+    config: ErrorTrainConfig,
+    val_examples: dict[str, torch.Tensor] | None = None,
+    log: Callable[[dict[str, Any]], None] | None = None,
+    log_every: int = 250,
+) -> list[dict[str, Any]]:
+    """Fit ``head`` in place by :func:`error_head_loss`; the history of logged steps."""
+    gen = torch.Generator().manual_seed(config.seed)
+    optim = torch.optim.AdamW(head.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        optim, lambda step: 0.5 * (1.0 + math.cos(math.pi * min(step, config.steps) / config.steps))
+    )
+    num_views, grid, history, running = examples["tokens"].shape[0], _grid(head, examples), [], []
+    for step in range(1, config.steps + 1):
+        head.train()
+        index = torch.randint(num_views, (config.batch_size,), generator=gen)
+        tokens, pixels = _head_inputs(head, examples, index)
+        log_b = head(tokens, pixels, grid=grid)[0]  # [batch, H, W]
+        loss = error_head_loss(log_b, examples["residual"][index], examples["valid"][index], config=config)
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        optim.step()
+        sched.step()
+        running.append(float(loss.detach()))
+        if step % log_every == 0 or step == config.steps:
+            row: dict[str, Any] = {"step": step, "train_nll": float(np.mean(running))}
+            running = []
+            if val_examples is not None:
+                val_log_b = predict_log_scale(head, val_examples)
+                r, valid = val_examples["residual"], val_examples["valid"]
+                row["val_nll"] = float(laplace_nll(val_log_b, r, valid))
+                row["val_nll_free_level"] = float(laplace_nll(val_log_b, r, valid, free_level=True))
+                if step == config.steps:
+                    row["val_spearman"] = error_spearman(val_log_b, val_examples)
+            history.append(row)
+            if log is not None:
+                log(row)
+    head.eval()
+    return history
+
+
+def _weights_digest(directory: Path) -> str:
+    digest = hashlib.md5()
+    with open(directory / "model.safetensors", "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _examples(path: Path, make: Callable[[], dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """The examples cached at ``path`` (safetensors), computed and written atomically if absent."""
+    from safetensors.torch import load_file, save_file
+
+    if path.is_file():
+        return load_file(str(path))
+    examples = make()
+    with atomic_path(path) as tmp:
+        save_file({k: v.contiguous() for k, v in examples.items()}, str(tmp))
+    return examples
+
+
+EXAMPLE_FIELDS = ("protocols", "split", "max_per_scene", "val_max_per_scene", "seed")
+
+
+def _examples_identity(identity: dict[str, Any]) -> dict[str, Any]:
+    """The part of a run's identity its cached examples depend on."""
+    config = identity.get("config") or {}
+    return {
+        **{k: identity.get(k) for k in ("z3d_weights_md5", "data", "val_data")},
+        **{k: config.get(k) for k in EXAMPLE_FIELDS},
+    }
+
+
+def run_error_training(
+    z3d: str | Path,
+    data: str | Path,
+    out: str | Path,
+    *,
+    config: ErrorTrainConfig,
+    val_data: str | Path | None = None,
+    overwrite: bool = False,
+    log: Callable[[str], None] = print,
+) -> Path:
+    """Collect the examples, fit the head, write ``out/model`` (the pipeline with its error head).
+
+    A run directory holds ``error_run.json`` (what it is: the Z3D weights' digest, the data, the
+    config). A rerun of the same run reuses its cached examples; another run in the directory
+    needs ``overwrite``, which still reuses the examples when what they were collected from
+    (the Z3D weights, the data, ``protocols``, ``split``, the per-scene counts, the seed) is the
+    same, the examples being a deterministic function of it.
+    """
+    from z3d.zoo import resolve_pipeline
+
+    out = Path(out)
+    pipeline = Z3DPipeline.from_pretrained(z3d)
+    if pipeline.model.config.dit.camera_conditioning != "rays_render" and config.num_token_inputs == 2:
+        raise ValueError(
+            f"{z3d}: a {pipeline.model.config.dit.camera_conditioning!r} model has no rendered view"
+        )
+    z3d_dir, _ = resolve_pipeline(z3d)
+    identity = {
+        "z3d": str(z3d), "z3d_weights_md5": _weights_digest(Path(z3d_dir)), "data": str(data),
+        "val_data": None if val_data is None else str(val_data), "config": config_to_dict(config),
+    }  # fmt: skip
+    run_file = out / RUN_CONFIG_NAME
+    previous = read_json_object(run_file) if run_file.is_file() else None
+    if previous is not None and previous != identity and not overwrite:
+        raise ValueError(f"{run_file}: another run is in {out} (pass --overwrite to start over)")
+    if previous is None and out.exists() and any(out.iterdir()) and not overwrite:
+        raise ValueError(f"{out}: not empty (pass --overwrite to start over)")
+    if previous is None or _examples_identity(previous) != _examples_identity(identity):
+        for stale in (out / "examples").glob("*.safetensors"):
+            stale.unlink()
+    (out / "examples").mkdir(parents=True, exist_ok=True)
+    write_json_atomic(run_file, identity)
+
+    def collect(root, split, protocol, per_scene):
+        def make():
+            log(f"collecting {root} {split} {protocol} (up to {per_scene} per scene)")
+            return collect_error_examples(
+                pipeline, root, protocol=protocol, split=split, max_per_scene=per_scene, seed=config.seed
+            )
+
+        return make
+
+    parts = [
+        _examples(
+            out / "examples" / f"train_{p}.safetensors", collect(data, config.split, p, config.max_per_scene)
+        )
+        for p in config.protocols
+    ]
+    examples = {k: torch.cat([p[k] for p in parts]) for k in EXAMPLE_KEYS}
+    val = None
+    if val_data is not None:
+        val = _examples(
+            out / "examples" / "val_1to1.safetensors",
+            collect(val_data, "test", "1to1", config.val_max_per_scene),
+        )
+    patch = pipeline.model.backbone.patch_size
+    head_config = ErrorHeadConfig(
+        token_dim=pipeline.model.config.dit.in_dim, num_token_inputs=config.num_token_inputs, patch_size=patch,
+        hidden_dim=config.hidden_dim, token_kernel=config.token_kernel, feature_channels=config.feature_channels,
+        conv_channels=config.conv_channels,
+    )  # fmt: skip
+    result = with_error_head(pipeline, head_config, seed=config.seed)
+    log(f"training the error head on {examples['tokens'].shape[0]} views for {config.steps} steps")
+    history = train_error_head(
+        result.model.error_head,
+        examples,
+        config=config,
+        val_examples=val,
+        log=lambda row: log(json.dumps(row)),
+    )
+    with open(out / "history.jsonl", "w") as f:
+        f.writelines(json.dumps(row) + "\n" for row in history)
+    result.metadata["error_head_training"] = {
+        **identity,
+        "views": int(examples["tokens"].shape[0]),
+        "history": history,
+    }
+    return result.save_pretrained(out / "model")
+
+
+def load_error_train_config(payload: dict[str, Any], *, where: str) -> ErrorTrainConfig:
+    """An :class:`ErrorTrainConfig` from a JSON object (unknown keys are errors)."""
+    return config_from_dict(ErrorTrainConfig, payload, where=where)

@@ -1,0 +1,77 @@
+"""The error head: its layout, its start, and the loss it is fitted by."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from z3d.heads.error import ErrorHead, ErrorHeadConfig, error_pixel_inputs, laplace_nll
+
+
+def _head(**kw) -> ErrorHead:
+    return ErrorHead(ErrorHeadConfig(token_dim=8, patch_size=4, hidden_dim=16, **kw))
+
+
+def test_error_head_starts_at_a_constant_scale_and_keeps_each_token_in_its_patch() -> None:
+    torch.manual_seed(0)
+    head = _head()
+    grid = (3, 5)  # h, w -> 12 x 20 pixels
+    tokens = [torch.randn(2, 1, 15, 8), torch.randn(2, 1, 15, 8)]
+    pixels = torch.randn(2, 1, 3, 12, 20)
+    out = head(tokens, pixels, grid=grid)
+    assert out.shape == (2, 1, 12, 20)
+    torch.testing.assert_close(out, torch.full_like(out, -2.0))  # the zeroed last conv: b = e^-2
+    with torch.no_grad():
+        for p in head.conv2.parameters():
+            p.normal_()
+    base = head(tokens, pixels, grid=grid)
+    moved = [t.clone() for t in tokens]
+    moved[0][:, :, 7] += 3.0  # the token at row 1, column 2 of the grid: pixels 4..7 x 8..11
+    changed = (head(moved, pixels, grid=grid) - base).abs().amax(dim=(0, 1)) > 1e-6  # [H, W]
+    rows, cols = torch.nonzero(changed, as_tuple=True)
+    # two 3x3 convolutions reach 2 pixels past the patch, no farther
+    assert rows.min() >= 4 - 2 and rows.max() <= 7 + 2 and cols.min() >= 8 - 2 and cols.max() <= 11 + 2
+    assert changed[4:8, 8:12].all()
+    with pytest.raises(ValueError, match="token inputs"):
+        head(tokens[:1], pixels, grid=grid)
+    with pytest.raises(ValueError, match="num_token_inputs"):
+        ErrorHeadConfig(token_dim=8, num_token_inputs=0)
+
+
+def test_laplace_nll_is_least_at_the_mean_absolute_residual() -> None:
+    residual = torch.randn(1, 8, 8, generator=torch.Generator().manual_seed(1)) * 0.3
+    valid = torch.ones(1, 8, 8, dtype=torch.bool)
+    valid[0, 0, 0] = False
+    residual[0, 0, 0] = 100.0  # off the valid pixels: ignored
+    best = residual[valid].abs().mean().log()
+    nll = [
+        float(laplace_nll(torch.full_like(residual, float(best + d)), residual, valid))
+        for d in (-0.1, 0, 0.1)
+    ]
+    assert nll[1] < nll[0] and nll[1] < nll[2]
+
+
+def test_error_pixel_inputs_mark_landed_pixels_and_their_gap() -> None:
+    depth = torch.tensor([[2.0, 2.0, 2.0]])
+    landed = torch.tensor([[0.0, 1.0, 20.0]])  # none; half; far beyond the clamp
+    conf = torch.tensor([[1.0, 2.0, 4.0]])
+    maps = error_pixel_inputs(depth[None], conf[None], landed)  # broadcast [1, 1, 3] -> [1, 3, 1, 3]
+    assert maps.shape == (1, 3, 1, 3)
+    torch.testing.assert_close(maps[0, 0, 0], torch.tensor([0.0, 1.0, 1.0]))
+    torch.testing.assert_close(maps[0, 1, 0], conf[0].log())
+    torch.testing.assert_close(
+        maps[0, 2, 0], torch.tensor([0.0, 2.0, 0.1]).log().clamp(-1, 1) * torch.tensor([0, 1, 1])
+    )
+
+
+def test_free_level_nll_scores_only_the_pattern_within_each_view() -> None:
+    gen = torch.Generator().manual_seed(2)
+    residual = torch.randn(3, 6, 6, generator=gen)
+    valid = torch.rand(3, 6, 6, generator=gen) > 0.2
+    log_b = torch.randn(3, 6, 6, generator=gen)
+    shifted = log_b + torch.tensor([1.0, -2.0, 0.5])[:, None, None]  # another level per view
+    free = laplace_nll(log_b, residual, valid, free_level=True)
+    torch.testing.assert_close(laplace_nll(shifted, residual, valid, free_level=True), free)
+    assert float(free) <= float(laplace_nll(log_b, residual, valid))  # the best level is no worse
+    # a different pattern scores differently
+    assert not torch.isclose(laplace_nll(log_b.flip(-1), residual, valid, free_level=True), free)

@@ -1,0 +1,103 @@
+"""Fitting the error head on a frozen Z3D's outputs (``z3d train z3d-error``)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from z3d.pipeline import Z3DPipeline
+from z3d.probes.error_task import (
+    ErrorTrainConfig,
+    collect_error_examples,
+    error_spearman,
+    predict_log_scale,
+    run_error_training,
+    train_error_head,
+    with_error_head,
+)
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+@pytest.fixture(scope="module")
+def render_z3d(tmp_path_factory) -> Z3DPipeline:
+    """A random tiny rendered-view Z3D at the eval world's 56², saved like a trained one."""
+    import dataclasses
+
+    from z3d.backbones.vggt import VGGT, vggt_toy_config
+    from z3d.diffusion.dit import dit_tiny
+    from z3d.model import Z3DConfig, Z3DModel
+    from z3d.pipeline import PreprocessConfig
+
+    torch.manual_seed(0)
+    backbone = VGGT(vggt_toy_config(embed_dim=32, depth=4, num_heads=2, img_size=56)).eval()
+    dit = dataclasses.replace(dit_tiny(64, depth=1, num_heads=2), camera_conditioning="rays_render")
+    model = Z3DModel(Z3DConfig(backbone_arch="vggt_toy", dit=dit, mirror_average=True), backbone)
+    pipe = Z3DPipeline(model, preprocess=PreprocessConfig(target_size=56), mixed_precision="no")
+    return Z3DPipeline.from_pretrained(pipe.save_pretrained(tmp_path_factory.mktemp("z3d") / "model"))
+
+
+def test_examples_are_the_conditional_means_log_residual_against_the_gt(render_z3d, eval_world) -> None:
+    from z3d.eval.runner import EvalConfig, iter_samples
+
+    ex = collect_error_examples(render_z3d, eval_world, protocol="2to4", split="test", max_per_scene=1)
+    assert render_z3d.model.config.mirror_average  # restored after the unmirrored collection
+    samples = [
+        s for _, s in iter_samples(eval_world, EvalConfig(protocol="2to4", split="test", max_per_scene=1))
+    ]
+    assert ex["tokens"].shape[0] == 4 * len(samples) and ex["pixels"].shape[1:] == (3, 56, 56)
+    gt = torch.cat([s.targets.depth for s in samples])
+    valid = ex["valid"]
+    torch.testing.assert_close(ex["residual"][valid], (ex["depth"][valid].log() - gt[valid].log()))
+    assert bool((ex["residual"][~valid] == 0).all()) and 0.5 < float(valid.float().mean()) <= 1
+
+
+def test_training_lowers_the_nll_and_ranks_the_error(render_z3d, eval_world) -> None:
+    from z3d.heads.error import ErrorHeadConfig, laplace_nll
+
+    ex = collect_error_examples(render_z3d, eval_world, protocol="1to1", split="test", max_per_scene=2)
+    pipe = with_error_head(render_z3d, ErrorHeadConfig(token_dim=64, patch_size=14, hidden_dim=16), seed=0)
+    head = pipe.model.error_head
+    before = float(laplace_nll(predict_log_scale(head, ex), ex["residual"], ex["valid"]))
+    history = train_error_head(
+        head, ex, config=ErrorTrainConfig(steps=60, batch_size=4, lr=3e-3), log_every=30
+    )
+    after = float(laplace_nll(predict_log_scale(head, ex), ex["residual"], ex["valid"]))
+    assert [row["step"] for row in history] == [30, 60] and after < before - 0.1
+    # the constant start ranks nothing; the fitted head ranks its training views' error
+    assert error_spearman(predict_log_scale(head, ex), ex) > 0.1
+
+
+def test_a_run_reuses_its_examples_and_refuses_another_run(render_z3d, eval_world, tmp_path) -> None:
+    from z3d.utils.io import CONFIG_NAME
+
+    z3d_dir = tmp_path / "z3d"
+    render_z3d.save_pretrained(z3d_dir)
+    config = ErrorTrainConfig(protocols=("1to1",), split="test", max_per_scene=1, steps=4, batch_size=2)
+    out = tmp_path / "run"
+    model_dir = run_error_training(z3d_dir, eval_world, out, config=config, log=lambda _: None)
+    examples = out / "examples" / "train_1to1.safetensors"
+    stamp = examples.stat().st_mtime_ns
+    saved = json.loads((model_dir / CONFIG_NAME).read_text())
+    assert saved["z3d"]["error_head"]["token_dim"] == 64 and saved["z3d"]["mirror_average"] is True
+    assert "error_head_training" in saved["metadata"]
+    loaded = Z3DPipeline.from_pretrained(model_dir)
+    assert loaded.model.error_head is not None
+    run_error_training(z3d_dir, eval_world, out, config=config, log=lambda _: None)  # the same run
+    assert examples.stat().st_mtime_ns == stamp
+    other = ErrorTrainConfig(protocols=("1to1",), split="test", max_per_scene=1, steps=5, batch_size=2)
+    with pytest.raises(ValueError, match="another run"):
+        run_error_training(z3d_dir, eval_world, out, config=other, log=lambda _: None)
+    run_error_training(z3d_dir, eval_world, out, config=other, overwrite=True, log=lambda _: None)
+    assert examples.stat().st_mtime_ns == stamp  # another head, the same examples
+    fewer = ErrorTrainConfig(protocols=("1to1",), split="test", max_per_scene=2, steps=5, batch_size=2)
+    with pytest.raises(ValueError, match="another run"):
+        run_error_training(z3d_dir, eval_world, out, config=fewer, log=lambda _: None)
+    run_error_training(z3d_dir, eval_world, out, config=fewer, overwrite=True, log=lambda _: None)
+    assert examples.stat().st_mtime_ns != stamp  # recollected: other samples
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "x").write_text("")
+    with pytest.raises(ValueError, match="not empty"):
+        run_error_training(z3d_dir, eval_world, tmp_path / "full", config=config, log=lambda _: None)
