@@ -75,3 +75,23 @@ def test_free_level_nll_scores_only_the_pattern_within_each_view() -> None:
     assert float(free) <= float(laplace_nll(log_b, residual, valid))  # the best level is no worse
     # a different pattern scores differently
     assert not torch.isclose(laplace_nll(log_b.flip(-1), residual, valid, free_level=True), free)
+
+
+def test_bilinear_token_maps_have_no_patch_borders() -> None:
+    torch.manual_seed(0)
+    head = _head(token_upsample="bilinear", num_token_inputs=1)
+    with torch.no_grad():
+        for p in head.conv2.parameters():
+            p.normal_()
+    grid, pixels = (3, 5), torch.zeros(1, 1, 3, 12, 20)
+    tokens = [torch.randn(1, 1, 15, 8)]
+    out = head(tokens, pixels, grid=grid)
+    assert out.shape == (1, 1, 12, 20)
+    moved = [tokens[0].clone()]
+    moved[0][:, :, 7] += 3.0 * torch.randn(
+        8
+    )  # row 1, column 2 (not a constant: the LayerNorm would remove it)
+    changed = (head(moved, pixels, grid=grid) - out).abs()[0, 0] > 1e-6  # [H, W]
+    assert changed[4:8, 8:12].all() and changed[:, 4:8].any() and changed[:, 12:16].any()
+    with pytest.raises(ValueError, match="token_upsample"):
+        ErrorHeadConfig(token_dim=8, token_upsample="nearest")

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 import torch.nn as nn
@@ -47,6 +48,10 @@ class ErrorHeadConfig:
         token_kernel: the kernel of a convolution over the patch grid between the MLP's two
             layers (1: each token alone; 3: each token with its 8 neighbours).
         feature_channels: maps per pixel the tokens contribute.
+        token_upsample: how token features become pixel maps: ``"patch"``, each token's own
+            ``feature_channels`` values for each of its patch's pixels (a linear unpatchify);
+            ``"bilinear"``, ``feature_channels`` values per token interpolated bilinearly
+            between patch centres (no patch borders).
         conv_channels: width of the pixel convolutions.
     """
 
@@ -56,9 +61,14 @@ class ErrorHeadConfig:
     hidden_dim: int = 128
     token_kernel: int = 1
     feature_channels: int = 4
+    token_upsample: Literal["patch", "bilinear"] = "patch"
     conv_channels: int = 16
 
     def __post_init__(self) -> None:
+        if self.token_upsample not in ("patch", "bilinear"):
+            raise ValueError(
+                f"ErrorHeadConfig.token_upsample: expected 'patch' or 'bilinear', got {self.token_upsample!r}"
+            )
         if self.token_kernel not in (1, 3, 5):
             raise ValueError(f"ErrorHeadConfig.token_kernel: expected 1, 3 or 5, got {self.token_kernel!r}")
         for name in (
@@ -92,7 +102,8 @@ class ErrorHead(nn.Module):
             if c.token_kernel == 1
             else nn.Conv2d(c.hidden_dim, c.hidden_dim, c.token_kernel, padding=c.token_kernel // 2)
         )
-        self.token_out = nn.Linear(c.hidden_dim, c.feature_channels * p * p)
+        per_token = c.feature_channels * p * p if c.token_upsample == "patch" else c.feature_channels
+        self.token_out = nn.Linear(c.hidden_dim, per_token)
         self.conv1 = nn.Conv2d(c.feature_channels + NUM_PIXEL_INPUTS, c.conv_channels, 3, padding=1)
         self.conv2 = nn.Conv2d(c.conv_channels, 1, 3, padding=1)
         # Start at a constant b = e^-2 ≈ 0.14 (about the toy model's mean |r|): zero last layer.
@@ -124,10 +135,14 @@ class ErrorHead(nn.Module):
             grid_maps = rearrange(hidden, "b s (h w) d -> (b s) d h w", h=h, w=w)  # [B·S, D, h, w]
             mixed = F.gelu(self.token_mix(grid_maps))
             hidden = hidden + rearrange(mixed, "(b s) d h w -> b s (h w) d", b=B, s=S)  # [B, S, P, D]
-        feats = self.token_out(hidden)  # [B, S, P, F·p·p]
-        maps = rearrange(
-            feats, "b s (h w) (f p q) -> (b s) f (h p) (w q)", h=h, w=w, p=p, q=p
-        )  # [B·S, F, H, W]
+        feats = self.token_out(hidden)  # [B, S, P, F·p·p] or [B, S, P, F]
+        if self.config.token_upsample == "patch":
+            maps = rearrange(
+                feats, "b s (h w) (f p q) -> (b s) f (h p) (w q)", h=h, w=w, p=p, q=p
+            )  # [B·S, F, H, W]
+        else:
+            coarse = rearrange(feats, "b s (h w) f -> (b s) f h w", h=h, w=w)  # [B·S, F, h, w]
+            maps = F.interpolate(coarse, size=(h * p, w * p), mode="bilinear", align_corners=False)
         x = torch.cat([maps, pixels.float().flatten(0, 1)], dim=1)  # [B·S, F + 3, H, W]
         log_b = self.conv2(F.gelu(self.conv1(x)))  # [B·S, 1, H, W]
         return log_b.clamp(*LOG_SCALE_RANGE).reshape(B, S, h * p, w * p)
