@@ -27,6 +27,7 @@ class _StubModels:
     def __init__(self) -> None:
         self.requests = []
         self.hold = None  # a threading.Event to wait for before answering, if set
+        self.with_error = False  # answer with an error head's expected |error| too
 
     def predict(self, request):
         self.requests.append(request)
@@ -36,7 +37,7 @@ class _StubModels:
         depth = np.full((8, 8), 2.0, np.float32)
         return ViewerPrediction(
             request=request, depth=depth, depth_std=0.1 * depth, K=np.eye(3), points=np.zeros((1, 3), np.float32),
-            record=None, run_s=0.0,
+            record=None, run_s=0.0, depth_error=0.2 * depth if self.with_error else None,
         )  # fmt: skip
 
     def context(self):
@@ -117,3 +118,13 @@ def test_an_error_names_its_request(app):
     shown = _wait_shown(app, good_id)
     assert shown["gt_camera"] == app.inputs.cameras[0].name
     assert app.state()["error"] is None and app.state()["error_request"] is None
+
+
+def test_the_expected_error_panel_shows_only_with_an_error_head(app):
+    _wait_shown(app, 1)
+    assert not app.error_panel.visible  # the stub's first answer has no expected error
+    app.models.with_error = True
+    app.gizmo.wxyz, app.gizmo.position = viser_from_cam_from_world(app.inputs.cameras[2].cam_from_world)
+    app._on_gizmo(SimpleNamespace(phase="end"))
+    _wait_shown(app, 2)
+    assert app.error_panel.visible

@@ -237,6 +237,9 @@ class ViewerApp:
         with self.image_window.add_tab("Depth"):
             self.depth_panel = gui.add_image(blank, label="Predicted depth", format="png")
             self.std_panel = gui.add_image(blank, label="Uncertainty (std over samples)", format="png")
+            self.error_panel = gui.add_image(
+                blank, label="Expected |error| (the error head)", format="png", visible=False
+            )
             self.gt_panel = gui.add_image(blank, label="Ground truth", format="png", visible=False)
         self.image_window.dock_left()
         self.image_window.set_width(300)
@@ -364,6 +367,11 @@ class ViewerApp:
             self.std_panel.visible = True
         else:
             self.std_panel.visible = False  # one sample: no spread to show
+        if pred.depth_error is not None:
+            valid = np.isfinite(pred.depth) & (pred.depth > 0)
+            error_img, _ = map_panel(pred.depth_error, cmap="viridis", vmin=0.0, units=units, valid=valid)
+            self.error_panel.image = error_img
+        self.error_panel.visible = pred.depth_error is not None  # a model without an error head, a baseline
         gt = self._gt_camera(request)
         metrics = ""
         if gt is not None:

@@ -94,8 +94,10 @@ class ViewerPrediction:
     is assembled from their depth and the shared source context), which is what the writers
     of ``z3d predict`` take.
 
+    ``depth_error`` is the error head's expected |error| (Z3D with one, else None).
+
     Shapes:
-        depth, depth_std [H, W] float32; K [3, 3] on the output grid; points [N, 3] world.
+        depth, depth_std, depth_error [H, W] float32; K [3, 3] on the output grid; points [N, 3] world.
     """
 
     request: ViewRequest
@@ -106,6 +108,7 @@ class ViewerPrediction:
     record: object
     run_s: float
     warnings: tuple[str, ...] = ()
+    depth_error: np.ndarray | None = None
 
 
 def camera_warnings(
@@ -288,12 +291,14 @@ class ViewerModels:
             record = _record(ctx, depth, pose, K_out)
         depth_np = record.depth[0].numpy().astype(np.float32)
         std = None if record.depth_std is None else record.depth_std[0].numpy().astype(np.float32)
+        error = getattr(record, "depth_error", None)
+        error = None if error is None else error[0].numpy().astype(np.float32)
         K_grid = record.targets_K[0].numpy().astype(np.float64)
         points = _lift(depth_np, K_grid, pose)
         warnings = camera_warnings(ctx.points, pose, K_grid, record.image_size, scale=ctx.scale)
         return ViewerPrediction(
             request=request, depth=depth_np, depth_std=std, K=K_grid, points=points, record=record,
-            run_s=time.perf_counter() - start, warnings=warnings,
+            run_s=time.perf_counter() - start, warnings=warnings, depth_error=error,
         )  # fmt: skip
 
     def _reproject(self, ctx: SourceContext, pose: np.ndarray, K_out: torch.Tensor) -> torch.Tensor:
