@@ -89,8 +89,9 @@ class Z3DConfig:
             choice on a trained model, like ``fill``; off: the paper).
         error_head: ``None`` (the paper), or a learnt per-pixel error scale of the conditional
             mean (:class:`z3d.heads.error.ErrorHead`, trained after the denoiser on its frozen
-            outputs, :mod:`z3d.train.error_task`); read only with ``point_estimate=
-            "conditional_mean"`` and ``dit.camera_conditioning="rays_render"``.
+            outputs, :mod:`z3d.probes.error_task`); read only with ``point_estimate=
+            "conditional_mean"``, and with its default two token inputs only on a
+            ``dit.camera_conditioning="rays_render"`` model (the rendered view's tokens).
     """
 
     backbone_arch: str = "vggt"

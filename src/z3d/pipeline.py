@@ -118,9 +118,10 @@ class Z3DPrediction:
             reprojection baseline's before its hole filling), 0 where no source point landed;
             with ``Z3DConfig.seen_tolerance`` the samples take it where they agree with it.
         depth_error: with a ``Z3DConfig.error_head`` and the conditional mean, its learnt
-            expected absolute error ``b · d̂`` per pixel (caller's units; ``b`` the Laplace scale
-            of the log-depth error, :mod:`z3d.heads.error`), averaged over samples' noises and
-            with ``mirror_average`` over both passes; else None.
+            expected absolute error ``b · d̂`` per pixel of the (unsnapped) conditional mean
+            (caller's units; ``b`` the Laplace scale of the log-depth error,
+            :mod:`z3d.heads.error`), averaged over samples' noises and with ``mirror_average``
+            over both passes; else None.
         error_inputs: only with ``return_error_inputs=True``: what the error head reads, and
             the decoded conditional mean it describes (for training it).
 
@@ -617,6 +618,10 @@ class Z3DPipeline:
         point_estimate = check_point_estimate(
             self.model.config.point_estimate if point_estimate is None else point_estimate
         )
+        if return_error_inputs and point_estimate != "conditional_mean":
+            raise ValueError(
+                f"return_error_inputs: needs point_estimate 'conditional_mean' (got {point_estimate!r})"
+            )
         src_images, orig_size = self._load_images(images)
         num_src = src_images.shape[0]
         if num_src > self.model.config.dit.max_views:
@@ -659,6 +664,22 @@ class Z3DPipeline:
         if pred.depth_error is not None and mirrored.depth_error is not None:
             error = 0.5 * (pred.depth_error + mirrored.depth_error.flip(-1))
         return replace(pred, depth=0.5 * (pred.depth + mirrored.depth.flip(-1)), depth_error=error)
+
+    @torch.no_grad()
+    def _expected_error(
+        self, tokens: list[torch.Tensor], pixels: torch.Tensor, depth: torch.Tensor, *, grid: tuple[int, int]
+    ) -> torch.Tensor:
+        """The error head's expected |error| ``b · d̂`` of a chunk's conditional means.
+
+        Shapes:
+            tokens 1 or 2 x [N, s, P, C] (standardised), pixels [N, s, 3, H, W], depth [N, s, H, W]
+            (the caller's units) -> [N, s, H, W].
+        """
+        head, device = self.model.error_head, self.device
+        with timed("z3d/error_head"):
+            used = [t.to(device) for t in tokens[: head.config.num_token_inputs]]
+            log_b = head(used, pixels.to(device), grid=grid)  # [N, s, H, W]
+        return log_b.float().cpu().exp() * depth
 
     def _run(
         self,
@@ -794,10 +815,7 @@ class Z3DPipeline:
                 if return_error_inputs:
                     input_chunks.append(([t[0] for t in tokens], pixels[0], mean_chunks[-1][0]))
                 if error_head is not None:
-                    with timed("z3d/error_head"):
-                        used = tokens[: error_head.config.num_token_inputs]
-                        log_b = error_head([t.to(device) for t in used], pixels.to(device), grid=grid)
-                    error_chunks.append(log_b.float().cpu().exp() * mean_chunks[-1])  # [N, s, H, W]
+                    error_chunks.append(self._expected_error(tokens, pixels, mean_chunks[-1], grid=grid))
             finite = torch.isfinite(depth_chunks[-1]).flatten(2).all(dim=2).all(dim=0)  # [s]
             if with_mean:
                 finite &= torch.isfinite(mean_chunks[-1]).flatten(2).all(dim=2).all(dim=0)
@@ -820,8 +838,6 @@ class Z3DPipeline:
         means = snap(torch.cat(mean_chunks, dim=1)) if with_mean else samples  # [N, S_tgt, H, W]
         error_inputs = None
         if return_error_inputs:
-            if not input_chunks:
-                raise ValueError("return_error_inputs: needs point_estimate 'conditional_mean'")
             error_inputs = ErrorInputs(
                 tokens=[torch.cat(parts, dim=0) for parts in zip(*(c[0] for c in input_chunks))],
                 pixels=torch.cat([c[1] for c in input_chunks]),

@@ -10,9 +10,11 @@ by its negative log-likelihood ``|r| / b + log b`` (:func:`laplace_nll`), whose 
 ``b = E|r|``, so ``b · d̂`` is the expected absolute error in depth units.
 
 Tokens go through a per-token MLP (optionally mixing each token with its neighbours on the
-patch grid) to ``feature_channels`` maps of the patch's pixels; the pixel maps join them in two
-3×3 convolutions. Trained after the denoiser, on its frozen
-outputs (:mod:`z3d.train.error_task`); it never changes the depth.
+patch grid) to ``feature_channels`` maps of the patch's pixels (or, ``token_upsample=
+"bilinear"``, maps interpolated between patch centres); the pixel maps join them in two 3×3
+convolutions. Trained after the denoiser, on its frozen outputs
+(:mod:`z3d.probes.error_task`, with each view's level free: :func:`laplace_nll`); it never
+changes the depth.
 """
 
 from __future__ import annotations

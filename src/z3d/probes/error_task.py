@@ -339,9 +339,15 @@ def run_error_training(
     def collect(root, split, protocol, per_scene):
         def make():
             log(f"collecting {root} {split} {protocol} (up to {per_scene} per scene)")
+
+            def progress(count: int) -> None:
+                if count % 200 == 0:
+                    log(f"  {count} samples")
+
             return collect_error_examples(
-                pipeline, root, protocol=protocol, split=split, max_per_scene=per_scene, seed=config.seed
-            )
+                pipeline, root, protocol=protocol, split=split, max_per_scene=per_scene, seed=config.seed,
+                progress=progress,
+            )  # fmt: skip
 
         return make
 
