@@ -260,3 +260,28 @@ def test_a_learnt_expected_error_is_recorded_in_the_aligned_units(eval_world, tm
     record = load_record(sorted((tmp_path / "predictions").glob("*.npz"))[0])
     valid = record.gt_valid
     assert abs(float(record.expected_error["doubled"][valid].mean()) - 0.2) < 0.02
+
+
+def test_error_spearman_scores_an_expected_error_against_the_unaligned_error(eval_world, tmp_path):
+    from z3d.eval.methods import MethodOutput
+    from z3d.eval.metrics.names import ERROR_SPEARMAN
+
+    class Knows:  # GT plus a column ramp, and that ramp as its expected error: a perfect ranking
+        name, is_oracle, solver = "knows", False, None
+
+        def __init__(self, flip: bool) -> None:
+            self.flip = flip
+
+        def predict(self, sample, *, scale, seed):
+            gt = sample.targets.depth
+            ramp = torch.linspace(0.01, 0.5, gt.shape[-1]).expand(gt.shape)
+            expected = ramp.flip(-1) if self.flip else ramp
+            return MethodOutput(
+                depth=torch.where(sample.targets.valid, gt, torch.ones(())) + ramp, expected_error=expected
+            )
+
+    good, bad = Knows(False), Knows(True)
+    bad.name = "inverted"
+    rows = evaluate([good, bad], eval_world, tmp_path, config=_config(max_per_bucket=1, save_predictions=0))
+    by_method = {r["method"]: r[ERROR_SPEARMAN] for r in rows}
+    assert by_method["knows"] > 0.99 and by_method["inverted"] < -0.99

@@ -33,6 +33,7 @@ import torch
 from z3d.data.sample import Z3DSample
 from z3d.eval.methods import OracleMethod, ReprojectionMethod
 from z3d.eval.metrics.names import ABS_REL, GRAD_WASSERSTEIN
+from z3d.eval.metrics.uncertainty import spearman
 from z3d.eval.runner import EvalConfig, iter_samples, sample_seed, score_prediction
 from z3d.model import encode_source_tokens, encode_target_tokens, relative_pose12, source_depth_scale
 from z3d.pipeline import Z3DPipeline
@@ -233,15 +234,6 @@ def steps_sweep(pipeline: Z3DPipeline, samples, config: DiagnosticsConfig) -> li
             {"steps": steps, "abs_rel": _mean(rows, ABS_REL), "grad_w1": _mean(rows, GRAD_WASSERSTEIN)}
         )
     return table
-
-
-def spearman(x: np.ndarray, y: np.ndarray) -> float:
-    """Spearman's rank correlation (average ranks for ties); NaN when either side is constant."""
-    from scipy.stats import spearmanr
-
-    if x.size < 3 or np.all(x == x[0]) or np.all(y == y[0]):
-        return float("nan")
-    return float(spearmanr(x, y).statistic)
 
 
 def _uncertainty_predictions(pipeline: Z3DPipeline, samples, config: DiagnosticsConfig):

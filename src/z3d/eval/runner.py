@@ -66,11 +66,13 @@ from z3d.eval.metrics.names import (
     DELTA1,
     DELTA1_SEEN,
     DELTA1_UNSEEN,
+    ERROR_SPEARMAN,
     HOLE_FRACTION,
     NUM_VALID,
     UNSEEN_FRACTION,
 )
 from z3d.eval.metrics.pointcloud import PointCloudConfig, evaluate_pointcloud
+from z3d.eval.metrics.uncertainty import error_rank_correlation
 from z3d.eval.records import PredictionRecord, save_record
 from z3d.model import source_depth_scale
 from z3d.utils.io import atomic_path
@@ -583,6 +585,11 @@ def _run_sample(methods, sample, sid, bucket, *, config, pseudo_gt, handle, done
             )
         if output.observed is not None:
             metrics[HOLE_FRACTION] = float((~output.observed & gt[1]).sum() / gt[1].sum().clamp_min(1))
+        if output.expected_error is not None:
+            with timed("metrics"):
+                metrics[ERROR_SPEARMAN] = error_rank_correlation(
+                    output.expected_error, output.depth, gt[0], gt[1]
+                )
         outputs[method.name] = (output, aligned, scales)
         if (sid, method.name) in done:
             continue

@@ -23,6 +23,7 @@ __all__ = [
     "DELTA1_UNSEEN",
     "DELTA2",
     "DELTA3",
+    "ERROR_SPEARMAN",
     "GRAD_MEAN",
     "GRAD_MEAN_DIFF",
     "GRAD_P50",
@@ -74,6 +75,8 @@ GRAD_SPIKE_EXCESS = "grad_spike_excess"
 
 # Reprojection diagnostics.
 HOLE_FRACTION = "hole_fraction"  # valid target pixels no source observed (filled, not seen)
+# Spearman of a method's learnt expected |error| (Z3D's error head) with its |error|, per view, averaged
+ERROR_SPEARMAN = "error_spearman"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -130,4 +133,7 @@ METRIC_INFO: dict[str, MetricInfo] = {
     ),
     GRAD_SPIKE_EXCESS: MetricInfo(label="spikes ↓", latex=r"spikes$\downarrow$", higher_is_better=False),
     HOLE_FRACTION: MetricInfo(label="holes", latex="holes", higher_is_better=None),
+    ERROR_SPEARMAN: MetricInfo(
+        label="error ρ ↑", latex=r"$\rho_\mathrm{error}\uparrow$", higher_is_better=True
+    ),
 }
