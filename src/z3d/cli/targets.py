@@ -438,11 +438,12 @@ def print_summary(rows: list[dict[str, Any]], prediction, out: Path) -> None:
     from rich.table import Table
 
     table = Table(title=f"z3d predict -> {out}  (scale: {prediction.scale_source}, x{prediction.scale:.4g})")
-    for col in ("target", "size", "depth min", "median", "max", "mean std"):
+    for col in ("target", "size", "depth min", "median", "max", "mean std", "mean exp. error"):
         table.add_column(col, justify="left" if col == "target" else "right")
     H, W = prediction.image_size
     for row in rows:
         d = row["depth"] or [float("nan")] * 3
         std = f"{row['mean_std']:.4g}" if "mean_std" in row else "-"
-        table.add_row(row["name"], f"{W}x{H}", *(f"{v:.4g}" for v in d), std)
+        error = f"{row['mean_expected_error']:.4g}" if "mean_expected_error" in row else "-"
+        table.add_row(row["name"], f"{W}x{H}", *(f"{v:.4g}" for v in d), std, error)
     Console().print(table)
