@@ -761,9 +761,12 @@ class Z3DPipeline:
         group, depth_chunks, conf_chunks, mean_chunks = self.target_group_size, [], [], []
         with_mean = point_estimate == "conditional_mean"
         error_head = model.error_head if with_mean else None
+        wants_error = with_mean and (error_head is not None or return_error_inputs)  # the head's inputs
         error_chunks, input_chunks = [], []
         rendered_std = (
-            None if rendered is None else model.standardized_on_cpu(rendered[backbone.target_tap])[0]
+            model.standardized_on_cpu(rendered[backbone.target_tap])[0]
+            if wants_error and rendered is not None
+            else None
         )  # [S_tgt, P, C]
 
         def decode(tokens: torch.Tensor, rendered_taps: list[torch.Tensor] | None):
@@ -805,7 +808,7 @@ class Z3DPipeline:
                 if with_mean:
                     decoded_mean = decode(x0_mean, rendered_chunk)
                     mean_chunks.append(decoded_mean.depth.float().cpu() * scale)
-            if with_mean and (error_head is not None or return_error_inputs):
+            if wants_error:
                 tokens = [x0_mean.float().cpu()]  # [N, s, P, C]
                 if rendered_std is not None:
                     tokens.append(rendered_std[start:stop].expand_as(tokens[0]))

@@ -29,8 +29,8 @@ from typing import Any
 
 import numpy as np
 import torch
-from scipy.stats import spearmanr
 
+from z3d.eval.metrics.uncertainty import error_rank_correlation
 from z3d.eval.runner import EvalConfig, iter_samples, sample_seed
 from z3d.heads.error import ErrorHead, ErrorHeadConfig, laplace_nll
 from z3d.model import Z3DModel, source_depth_scale
@@ -167,8 +167,8 @@ def _collect(pipeline, root, *, protocol, split, max_per_scene, seed, progress):
 
 
 def _head_inputs(head: ErrorHead, examples: dict[str, torch.Tensor], index: torch.Tensor):
-    tokens = [examples["tokens"][index].float()[None], examples["rendered"][index].float()[None]]
-    return tokens[: head.config.num_token_inputs], examples["pixels"][index].float()[None]
+    keys = ("tokens", "rendered")[: head.config.num_token_inputs]
+    return [examples[k][index].float()[None] for k in keys], examples["pixels"][index].float()[None]
 
 
 def _grid(head: ErrorHead, examples: dict[str, torch.Tensor]) -> tuple[int, int]:
@@ -193,20 +193,12 @@ def predict_log_scale(
 def error_spearman(log_b: torch.Tensor, examples: dict[str, torch.Tensor]) -> float:
     """Spearman of the expected |error| ``b · d̂`` with the |error| ``|d̂ − d|``, per view, averaged.
 
-    The diagnostics' uncertainty measure (``z3d analyze z3d``), on the examples' views.
+    The diagnostics' uncertainty measure (``z3d analyze z3d``, ``z3d eval``'s ``error_spearman``:
+    :func:`z3d.eval.metrics.uncertainty.error_rank_correlation`), on the examples' views.
     """
-    rhos = []
-    for v in range(log_b.shape[0]):
-        valid = examples["valid"][v]
-        if int(valid.sum()) < 3:
-            continue
-        depth = examples["depth"][v][valid]
-        gt = depth / examples["residual"][v][valid].exp()
-        expected = (log_b[v][valid].exp() * depth).numpy()
-        rho = spearmanr(expected, (depth - gt).abs().numpy()).statistic
-        if np.isfinite(rho):
-            rhos.append(float(rho))
-    return float(np.mean(rhos)) if rhos else float("nan")
+    depth = examples["depth"]
+    gt = depth / examples["residual"].exp()  # the residual is log(d̂ / d) on the valid pixels
+    return error_rank_correlation(log_b.exp() * depth, depth, gt, examples["valid"])
 
 
 def error_head_loss(

@@ -360,15 +360,14 @@ class ViewerApp:
             self._add_source_points()
         depth_img, (lo, hi) = map_panel(pred.depth, cmap="turbo", units=units)
         self.depth_panel.image = depth_img
+        valid = np.isfinite(pred.depth) & (pred.depth > 0)
         if pred.depth_std is not None:
-            valid = np.isfinite(pred.depth) & (pred.depth > 0)
             std_img, _ = map_panel(pred.depth_std, cmap="viridis", vmin=0.0, units=units, valid=valid)
             self.std_panel.image = std_img
             self.std_panel.visible = True
         else:
             self.std_panel.visible = False  # one sample: no spread to show
         if pred.depth_error is not None:
-            valid = np.isfinite(pred.depth) & (pred.depth > 0)
             error_img, _ = map_panel(pred.depth_error, cmap="viridis", vmin=0.0, units=units, valid=valid)
             self.error_panel.image = error_img
         self.error_panel.visible = pred.depth_error is not None  # a model without an error head, a baseline
