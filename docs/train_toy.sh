@@ -36,7 +36,8 @@
 # z3d_render_one50_ssi_1200_s1, z3d_render_one50_ssi_1200_s2),
 # all (a regressor of the conditional mean), z3d_render_one100_s1 (1200 steps:
 # z3d_render_one100_1200_s1; on 600 rooms: world_600 features_1to1_600_6400_render
-# z3d_render_one100_600_s1) (THREADS=2 where one runs alone); the shipped Z3D's error head: z3d_error_head.
+# z3d_render_one100_600_s1) (THREADS=2 where one runs alone); the shipped Z3D's error head: z3d_error_head;
+# its depth refiner and error head, fitted on rooms the denoiser never saw: world_600 z3d_refine.
 # BF16=1 encodes the caches under bf16 autocast (only where the CPU has AMX; fp32 elsewhere).
 # Re-runnable: a finished run (OUT/model/config.json) is skipped, a begun one (a non-empty OUT)
 # resumes from its last checkpoint (from step 0 when it has none: `z3d train` refuses a non-empty
@@ -500,6 +501,23 @@ step_z3d_error_head() {
   timed error_head_v1 z3d train z3d-error --z3d "${Z3D:-$R/render_one75_1200_s2/model}" --data "$D" \
     --val-data "${DV:-data/toy112_val}" \
     --out "$R/error_head_v1" --threads "${THREADS:-2}"
+}
+
+# The depth refiner and the error head on D600's 400 rooms that D lacks (world_600 first), on the
+# shipped Z3D's denoiser (its examples are the unrefined conditional mean's, whatever heads the
+# model given already has).
+DU=${DU:-data/toy112_unseen}
+step_z3d_refine() {
+  [[ -f $R/error_head_v2/model/config.json ]] && { echo "skip $R/error_head_v2 (finished)"; return; }
+  mkdir -p "$DU/train"
+  cp "$D600/ATTRIBUTION.md" "$DU/" 2>/dev/null || true
+  for i in $(seq 200 599); do
+    scene=$(printf "train_s0_%05d" "$i")
+    ln -sfn "$(realpath --relative-to="$DU/train" "$D600/train/$scene")" "$DU/train/$scene"
+  done
+  timed error_head_v2 z3d train z3d-error --z3d "${Z3D:-toy}" --data "$DU" \
+    --val-data "${DV:-data/toy112_val}" --out "$R/error_head_v2" --set max_per_scene=2 --set refine=true \
+    --threads "${THREADS:-2}"
 }
 
 # LVSM does not use the 3DFM (it renders RGB; the 3DFM reads its output at evaluation).

@@ -495,3 +495,48 @@ def test_error_head_reports_the_expected_error_of_the_conditional_mean_and_round
         dataclasses.replace(
             pipe.model.config, dit=dataclasses.replace(pipe.model.config.dit, camera_conditioning="rays")
         )
+
+
+def test_refiner_corrects_the_conditional_mean_before_the_error_head_and_round_trips(tmp_path) -> None:
+    """depth = d̂ · exp(δ(error_inputs)); depth_error = b · that depth; the samples are the refiner-less model's."""
+    from z3d.heads.error import ErrorHeadConfig
+    from z3d.heads.refine import DepthRefiner, DepthRefinerConfig
+    from z3d.probes.error_task import with_error_head
+
+    plain = tiny_pipeline(5, camera_conditioning="rays_render")
+    torch.manual_seed(0)
+    refiner = DepthRefiner(
+        DepthRefinerConfig(token_dim=64, patch_size=14, num_token_inputs=2, conv_channels=4)
+    )
+    with torch.no_grad():
+        for p in refiner.conv_out.parameters():  # off its identity start
+            p.normal_(std=0.05, generator=torch.Generator().manual_seed(2))
+    head = ErrorHeadConfig(token_dim=64, patch_size=14, hidden_dim=16)
+    pipe = with_error_head(plain, head, seed=3, refiner=refiner)
+    images = torch.rand(1, 3, 56, 56, generator=torch.Generator().manual_seed(1))
+    cams, K = _cameras(3), _K(2, W=56, H=56)
+    kw = dict(num_steps=2, seed=4, metric_scale=2.0, point_estimate="conditional_mean")
+    call = dict(targets_cam_from_world=cams[1:], targets_K=K, source_cam_from_world=cams[:1])
+    pred = pipe(images, **call, **kw, return_error_inputs=True)
+    ref = plain(images, **call, **kw)
+    inputs = pred.error_inputs
+    torch.testing.assert_close(inputs.depth, ref.depth)  # the inputs are the unrefined estimate's
+    with torch.no_grad():
+        delta = refiner(
+            [t[None] for t in inputs.tokens], inputs.pixels[None], inputs.depth[None], grid=(4, 4)
+        )[0]
+        log_b = pipe.model.error_head([t[None] for t in inputs.tokens], inputs.pixels[None], grid=(4, 4))[0]
+    assert float(delta.abs().max()) > 1e-3
+    torch.testing.assert_close(pred.depth, ref.depth * delta.exp())
+    torch.testing.assert_close(pred.depth_error, log_b.exp() * pred.depth)
+    torch.testing.assert_close(
+        pred.depth_samples, ref.depth_samples
+    )  # the refiner reads the conditional mean only
+    samples = pipe(images, **call, **{**kw, "point_estimate": "samples"})
+    torch.testing.assert_close(
+        samples.depth, plain(images, **call, **{**kw, "point_estimate": "samples"}).depth
+    )
+    pipe.save_pretrained(tmp_path / "with_refiner")
+    loaded = type(pipe).from_pretrained(tmp_path / "with_refiner", mixed_precision="no")
+    assert loaded.model.config.refiner == refiner.config
+    torch.testing.assert_close(loaded(images, **call, **kw).depth, pred.depth)

@@ -43,6 +43,7 @@ from z3d.geometry.rays import (
     warp_source_indices,
 )
 from z3d.heads.error import ErrorHead, ErrorHeadConfig
+from z3d.heads.refine import DepthRefiner, DepthRefinerConfig
 from z3d.utils.shapes import check_shapes
 
 # The DPT taps other than ``target_tap`` when decoding: a tap fill (DECISIONS §2), or
@@ -92,6 +93,11 @@ class Z3DConfig:
             outputs, :mod:`z3d.probes.error_task`); read only with ``point_estimate=
             "conditional_mean"``, and with its default two token inputs only on a
             ``dit.camera_conditioning="rays_render"`` model (the rendered view's tokens).
+        refiner: ``None`` (the paper), or a learnt pixel-space correction of the conditional
+            mean's log depth (:class:`z3d.heads.refine.DepthRefiner`, trained after the
+            denoiser on its frozen outputs with the error head, :mod:`z3d.probes.error_task`);
+            it reads what the error head reads, applies before the error head (whose expected
+            error is then the refined depth's) and, like it, only to the conditional mean.
     """
 
     backbone_arch: str = "vggt"
@@ -102,6 +108,7 @@ class Z3DConfig:
     point_estimate: Z3DPointEstimate = "samples"
     mirror_average: bool = False
     error_head: ErrorHeadConfig | None = None
+    refiner: DepthRefinerConfig | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.mirror_average, bool):
@@ -120,16 +127,18 @@ class Z3DConfig:
                 f"Z3DConfig.fill 'rendered' needs dit.camera_conditioning 'rays_render' "
                 f"(got {self.dit.camera_conditioning!r}): only that model renders its target views"
             )
-        if self.error_head is not None:
-            if self.dit.camera_conditioning != "rays_render" and self.error_head.num_token_inputs == 2:
+        for name in ("error_head", "refiner"):
+            head = getattr(self, name)
+            if head is None:
+                continue
+            if self.dit.camera_conditioning != "rays_render" and head.num_token_inputs == 2:
                 raise ValueError(
-                    "Z3DConfig.error_head: num_token_inputs 2 reads the rendered view's tokens, which "
+                    f"Z3DConfig.{name}: num_token_inputs 2 reads the rendered view's tokens, which "
                     f"only dit.camera_conditioning 'rays_render' has (got {self.dit.camera_conditioning!r})"
                 )
-            if self.error_head.token_dim != self.dit.in_dim:
+            if head.token_dim != self.dit.in_dim:
                 raise ValueError(
-                    f"Z3DConfig.error_head.token_dim {self.error_head.token_dim} != the denoiser's "
-                    f"token dim {self.dit.in_dim}"
+                    f"Z3DConfig.{name}.token_dim {head.token_dim} != the denoiser's token dim {self.dit.in_dim}"
                 )
 
 
@@ -374,12 +383,15 @@ class Z3DModel(FrozenEncoderFlowModel):
                 f"Z3DConfig.dit.num_taps {config.dit.num_taps} != backbone taps {len(backbone.tap_layers)}"
             )
         super().__init__(config, backbone, token_dim=backbone.token_dim)
-        if config.error_head is not None and config.error_head.patch_size != backbone.patch_size:
-            raise ValueError(
-                f"Z3DConfig.error_head.patch_size {config.error_head.patch_size} != the backbone's "
-                f"patch size {backbone.patch_size}"
-            )
+        for name in ("error_head", "refiner"):
+            head = getattr(config, name)
+            if head is not None and head.patch_size != backbone.patch_size:
+                raise ValueError(
+                    f"Z3DConfig.{name}.patch_size {head.patch_size} != the backbone's patch size "
+                    f"{backbone.patch_size}"
+                )
         self.error_head = None if config.error_head is None else ErrorHead(config.error_head)
+        self.refiner = None if config.refiner is None else DepthRefiner(config.refiner)
 
     @torch.no_grad()
     def camera_geometry(

@@ -99,7 +99,8 @@ class Z3DPrediction:
     Attributes:
         depth: z-depth at every target in the caller's units: the mean over samples, or with
             ``point_estimate="conditional_mean"`` the mean over samples of the decoded
-            conditional mean (each sample's σ = 1 estimate); with ``Z3DConfig.mirror_average``,
+            conditional mean (each sample's σ = 1 estimate, corrected by the
+            ``Z3DConfig.refiner`` where the model has one); with ``Z3DConfig.mirror_average``,
             averaged with the same estimate of the mirrored world, flipped back (the samples
             and their std stay the unmirrored call's).
         depth_std: per-pixel standard deviation across samples (``num_samples > 1``, else None).
@@ -118,7 +119,7 @@ class Z3DPrediction:
             reprojection baseline's before its hole filling), 0 where no source point landed;
             with ``Z3DConfig.seen_tolerance`` the samples take it where they agree with it.
         depth_error: with a ``Z3DConfig.error_head`` and the conditional mean, its learnt
-            expected absolute error ``b · d̂`` per pixel of the (unsnapped) conditional mean
+            expected absolute error ``b · d̂`` per pixel of the (unsnapped, refined) conditional mean
             (caller's units; ``b`` the Laplace scale of the log-depth error,
             :mod:`z3d.heads.error`), averaged over samples' noises and with ``mirror_average``
             over both passes; else None.
@@ -152,13 +153,15 @@ class Z3DPrediction:
 
 @dataclass(frozen=True, kw_only=True)
 class ErrorInputs:
-    """What :class:`z3d.heads.error.ErrorHead` reads for each target, from one noise's conditional mean.
+    """What the pixel heads read for each target, from one noise's conditional mean.
+
+    The inputs of :class:`z3d.heads.error.ErrorHead` and :class:`z3d.heads.refine.DepthRefiner`.
 
     Attributes:
         tokens: the conditional mean's clean target-tap tokens, then (``"rays_render"``) the
             rendered view's, both standardised.
         pixels: :func:`z3d.heads.error.error_pixel_inputs` of that conditional mean.
-        depth: that conditional mean decoded, unsnapped, in the caller's units.
+        depth: that conditional mean decoded, unsnapped and unrefined, in the caller's units.
 
     Shapes:
         tokens 1 or 2 x [S_tgt, P, C]; pixels [S_tgt, 3, H, W]; depth [S_tgt, H, W].
@@ -237,17 +240,20 @@ def _trainable_parts(model: Z3DModel) -> nn.Module:
     parts = {"denoiser": model.denoiser, "standardizer": model.standardizer}
     if model.error_head is not None:
         parts["error_head"] = model.error_head
+    if model.refiner is not None:
+        parts["refiner"] = model.refiner
     return nn.ModuleDict(parts)
 
 
 def z3d_state_dict(model: Z3DModel) -> dict[str, torch.Tensor]:
     """The denoiser and standardiser tensors (``denoiser.*``, ``standardizer.*``; ``error_head.*``
-    with a ``Z3DConfig.error_head``), CPU, contiguous."""
+    with a ``Z3DConfig.error_head``, ``refiner.*`` with a ``Z3DConfig.refiner``), CPU, contiguous."""
     return {k: v.detach().cpu().contiguous() for k, v in _trainable_parts(model).state_dict().items()}
 
 
 def load_z3d_weights(model: Z3DModel, path: str | Path) -> None:
-    """Strictly load ``denoiser.*`` + ``standardizer.*`` (+ ``error_head.*``) from a ``model.safetensors``."""
+    """Strictly load ``denoiser.*`` + ``standardizer.*`` (+ ``error_head.*``, ``refiner.*``) from a
+    ``model.safetensors``."""
     load_state_dict_into(_trainable_parts(model), read_state_dict(path), source=str(path))
 
 
@@ -666,20 +672,31 @@ class Z3DPipeline:
         return replace(pred, depth=0.5 * (pred.depth + mirrored.depth.flip(-1)), depth_error=error)
 
     @torch.no_grad()
-    def _expected_error(
-        self, tokens: list[torch.Tensor], pixels: torch.Tensor, depth: torch.Tensor, *, grid: tuple[int, int]
+    def _pixel_head(
+        self,
+        name: str,
+        tokens: list[torch.Tensor],
+        pixels: torch.Tensor,
+        depth: torch.Tensor,
+        *,
+        grid: tuple[int, int],
     ) -> torch.Tensor:
-        """The error head's expected |error| ``b · d̂`` of a chunk's conditional means.
+        """A chunk's conditional means ``depth`` times ``exp`` of a pixel head's map: the error head's
+        expected |error| ``b · d̂`` (``name="error_head"``) or the refiner's corrected depth
+        ``d̂ · exp(δ)`` (``name="refiner"``).
 
         Shapes:
             tokens 1 or 2 x [N, s, P, C] (standardised), pixels [N, s, 3, H, W], depth [N, s, H, W]
             (the caller's units) -> [N, s, H, W].
         """
-        head, device = self.model.error_head, self.device
-        with timed("z3d/error_head"):
+        head, device = getattr(self.model, name), self.device
+        with timed(f"z3d/{name}"):
             used = [t.to(device) for t in tokens[: head.config.num_token_inputs]]
-            log_b = head(used, pixels.to(device), grid=grid)  # [N, s, H, W]
-        return log_b.float().cpu().exp() * depth
+            if name == "refiner":
+                log_map = head(used, pixels.to(device), depth.to(device), grid=grid)  # δ [N, s, H, W]
+            else:
+                log_map = head(used, pixels.to(device), grid=grid)  # log b [N, s, H, W]
+        return log_map.float().cpu().exp() * depth
 
     def _run(
         self,
@@ -761,7 +778,9 @@ class Z3DPipeline:
         group, depth_chunks, conf_chunks, mean_chunks = self.target_group_size, [], [], []
         with_mean = point_estimate == "conditional_mean"
         error_head = model.error_head if with_mean else None
-        wants_error = with_mean and (error_head is not None or return_error_inputs)  # the head's inputs
+        refiner = model.refiner if with_mean else None
+        # the pixel heads' inputs (the refiner's and the error head's are the same)
+        wants_error = with_mean and (error_head is not None or refiner is not None or return_error_inputs)
         error_chunks, input_chunks = [], []
         rendered_std = (
             model.standardized_on_cpu(rendered[backbone.target_tap])[0]
@@ -817,8 +836,12 @@ class Z3DPipeline:
                 )  # [N, s, 3, H, W]
                 if return_error_inputs:
                     input_chunks.append(([t[0] for t in tokens], pixels[0], mean_chunks[-1][0]))
+                if refiner is not None:
+                    mean_chunks[-1] = self._pixel_head("refiner", tokens, pixels, mean_chunks[-1], grid=grid)
                 if error_head is not None:
-                    error_chunks.append(self._expected_error(tokens, pixels, mean_chunks[-1], grid=grid))
+                    error_chunks.append(
+                        self._pixel_head("error_head", tokens, pixels, mean_chunks[-1], grid=grid)
+                    )
             finite = torch.isfinite(depth_chunks[-1]).flatten(2).all(dim=2).all(dim=0)  # [s]
             if with_mean:
                 finite &= torch.isfinite(mean_chunks[-1]).flatten(2).all(dim=2).all(dim=0)

@@ -101,3 +101,45 @@ def test_a_run_reuses_its_examples_and_refuses_another_run(render_z3d, eval_worl
     (tmp_path / "full" / "x").write_text("")
     with pytest.raises(ValueError, match="not empty"):
         run_error_training(z3d_dir, eval_world, tmp_path / "full", config=config, log=lambda _: None)
+
+
+def test_refiner_fitting_lowers_its_loss_and_the_run_carries_both_heads(
+    render_z3d, eval_world, tmp_path
+) -> None:
+    from z3d.heads.refine import DepthRefiner, DepthRefinerConfig, refine_loss
+    from z3d.probes.error_task import aligned_abs_rel, predict_refinement, refined_examples, train_refiner
+
+    ex = collect_error_examples(render_z3d, eval_world, protocol="1to1", split="test", max_per_scene=2)
+    torch.manual_seed(0)
+    refiner = DepthRefiner(DepthRefinerConfig(token_dim=64, patch_size=14, conv_channels=8))
+    assert bool((predict_refinement(refiner, ex) == 0).all())  # the identity at the start
+    before = float(refine_loss(torch.zeros_like(ex["residual"]), ex["residual"], ex["valid"]))
+    config = ErrorTrainConfig(refine=True, refine_steps=40, batch_size=4, refine_lr=3e-3)
+    history = train_refiner(refiner, ex, config=config, val_examples=ex, log_every=20)
+    delta = predict_refinement(refiner, ex)
+    assert [row["step"] for row in history] == [20, 40]
+    assert history[-1]["val_loss"] < before and history[-1]["val_abs_rel_unrefined"] == aligned_abs_rel(ex)
+    refined = refined_examples(ex, delta)
+    torch.testing.assert_close(refined["depth"], ex["depth"] * delta.exp())
+    valid = ex["valid"]
+    torch.testing.assert_close(
+        refined["residual"][valid],
+        refined["depth"][valid].log() - (ex["depth"] / ex["residual"].exp())[valid].log(),
+    )
+
+    z3d_dir = tmp_path / "z3d"
+    render_z3d.save_pretrained(z3d_dir)
+    run = ErrorTrainConfig(protocols=("1to1",), split="test", max_per_scene=1, steps=4, batch_size=2,
+                           refine=True, refine_steps=6, refine_conv_channels=4)  # fmt: skip
+    model_dir = run_error_training(z3d_dir, eval_world, tmp_path / "run", config=run, log=lambda _: None)
+    loaded = Z3DPipeline.from_pretrained(model_dir)
+    assert loaded.model.refiner is not None and loaded.model.refiner.config.conv_channels == 4
+    assert loaded.model.error_head is not None
+    assert (
+        "refiner_history"
+        in json.loads((model_dir / "config.json").read_text())["metadata"]["error_head_training"]
+    )
+    # a run without refine on that model drops the refiner: its head describes the unrefined depth
+    plain = ErrorTrainConfig(protocols=("1to1",), split="test", max_per_scene=1, steps=4, batch_size=2)
+    again = run_error_training(model_dir, eval_world, tmp_path / "run2", config=plain, log=lambda _: None)
+    assert Z3DPipeline.from_pretrained(again).model.refiner is None

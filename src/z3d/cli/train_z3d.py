@@ -316,7 +316,9 @@ def z3d_error_command(
     """Fit Z3D's error head (a learnt per-pixel error scale) on a trained model's frozen outputs.
 
     The examples are cached in OUT/examples; rerunning the same run reuses them. OUT/model is the
-    pipeline with the head (its depth unchanged; `depth_error` added).
+    pipeline with the head (its depth unchanged; `depth_error` added). With `--set refine=true`
+    a depth refiner (a learnt pixel-space correction of the depth) is fitted first on the same
+    examples, and the head on the refined depth; OUT/model then carries both.
     """
     from z3d.cli.train import apply_overrides as apply_dotted
     from z3d.probes.error_task import ErrorTrainConfig, load_error_train_config, run_error_training

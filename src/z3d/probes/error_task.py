@@ -1,9 +1,11 @@
-"""Training Z3D's error head on its frozen outputs (``z3d train z3d-error``).
+"""Training Z3D's pixel heads on its frozen outputs (``z3d train z3d-error``).
 
 The denoiser is trained and frozen; :class:`z3d.heads.error.ErrorHead` learns, from what the
 pipeline had and made for a target, the scale ``b`` of a Laplace law of the conditional mean's
-log-depth error against the ground truth. Like a probe it reads a frozen model and is fitted on
-the training rooms:
+log-depth error against the ground truth, and (``ErrorTrainConfig.refine``)
+:class:`z3d.heads.refine.DepthRefiner`, from the same inputs, a correction of that log depth.
+Like a probe each reads a frozen model and is fitted on training rooms (the denoiser's own or
+rooms it never saw: on the toy world both gave the same validation scores, docs/models.md):
 
 1. :func:`collect_error_examples` runs the pipeline (the conditional mean, one Euler step, the
    unmirrored pass, in the GT's units as ``z3d eval`` hands them over) on a split's mined
@@ -12,8 +14,11 @@ the training rooms:
 2. :func:`train_error_head` fits the head by :func:`error_head_loss` (the Laplace NLL of the
    pattern of ``b`` within each view, plus a little of the plain NLL for its level; AdamW,
    cosine decay, batches of views).
-3. :func:`run_error_training` does both in a run directory (examples cached there, so a rerun
-   of the same run reuses them) and writes the pipeline with the head beside its unchanged
+   With ``refine``, :func:`train_refiner` first fits the refiner (:func:`z3d.heads.refine.
+   refine_loss`, the L1 of the refined log depth's error, each view's level free), and the
+   error head then learns the refined depth's residual.
+3. :func:`run_error_training` does it all in a run directory (examples cached there, so a rerun
+   of the same run reuses them) and writes the pipeline with the heads beside its unchanged
    denoiser (``model/``).
 """
 
@@ -29,10 +34,14 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.nn as nn
 
+from z3d.eval.metrics.depth import evaluate_depth
+from z3d.eval.metrics.names import ABS_REL
 from z3d.eval.metrics.uncertainty import error_rank_correlation
 from z3d.eval.runner import EvalConfig, iter_samples, sample_seed
 from z3d.heads.error import ErrorHead, ErrorHeadConfig, laplace_nll
+from z3d.heads.refine import DepthRefiner, DepthRefinerConfig, refine_loss
 from z3d.model import Z3DModel, source_depth_scale
 from z3d.pipeline import Z3DPipeline
 from z3d.utils.config import config_from_dict, config_to_dict
@@ -40,11 +49,15 @@ from z3d.utils.io import atomic_path, read_json_object, write_json_atomic
 
 __all__ = [
     "ErrorTrainConfig",
+    "aligned_abs_rel",
     "error_head_loss",
     "collect_error_examples",
     "error_spearman",
+    "predict_refinement",
+    "refined_examples",
     "run_error_training",
     "train_error_head",
+    "train_refiner",
     "with_error_head",
 ]
 
@@ -68,6 +81,14 @@ class ErrorTrainConfig:
             plain NLL (its level, so that ``b · d̂`` stays an expected error).
         hidden_dim / token_kernel / feature_channels / conv_channels / num_token_inputs: the head
             (:class:`z3d.heads.error.ErrorHeadConfig`).
+        refine: fit a depth refiner (:class:`z3d.heads.refine.DepthRefiner`) first, on the same
+            examples, and the error head on the refined depth's residual; the model written
+            carries both. Off: the error head alone, on the conditional mean as decoded.
+        refine_steps / refine_lr: its AdamW steps (batches of ``batch_size`` views) and
+            learning rate, decayed by a cosine to 0.
+        refine_token_inputs / refine_conv_channels / refine_dilations: the refiner
+            (:class:`z3d.heads.refine.DepthRefinerConfig`; 0 token inputs: the pixel maps and
+            the depth alone).
     """
 
     protocols: tuple[str, ...] = ("1to1", "2to4")
@@ -85,17 +106,28 @@ class ErrorTrainConfig:
     feature_channels: int = 4
     conv_channels: int = 16
     num_token_inputs: int = 2
+    refine: bool = False
+    refine_steps: int = 1500
+    refine_lr: float = 1e-3
+    refine_token_inputs: int = 0
+    refine_conv_channels: int = 16
+    refine_dilations: tuple[int, ...] = (2, 4, 1)
 
 
-def with_error_head(pipeline: Z3DPipeline, head: ErrorHeadConfig, *, seed: int = 0) -> Z3DPipeline:
+def with_error_head(
+    pipeline: Z3DPipeline, head: ErrorHeadConfig, *, seed: int = 0, refiner: DepthRefiner | None = None
+) -> Z3DPipeline:
     """A copy of ``pipeline`` whose model carries a fresh error head (initialised from ``seed``;
-    the backbone, denoiser and statistics shared)."""
+    the backbone, denoiser and statistics shared) and ``refiner`` (a trained depth refiner,
+    shared; None: no refiner, whatever ``pipeline`` had)."""
     old = pipeline.model
-    config = replace(old.config, error_head=head)
+    config = replace(old.config, error_head=head, refiner=None if refiner is None else refiner.config)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         model = Z3DModel(config, old.backbone)
     model.denoiser, model.standardizer = old.denoiser, old.standardizer
+    if refiner is not None:
+        model.refiner = refiner
     return Z3DPipeline(
         model, preprocess=pipeline.preprocess, mixed_precision=pipeline.mixed_precision,
         metadata=dict(pipeline.metadata),
@@ -166,28 +198,39 @@ def _collect(pipeline, root, *, protocol, split, max_per_scene, seed, progress):
     return {k: torch.cat(v) for k, v in parts.items()}
 
 
-def _head_inputs(head: ErrorHead, examples: dict[str, torch.Tensor], index: torch.Tensor):
-    keys = ("tokens", "rendered")[: head.config.num_token_inputs]
+def _head_inputs(num_token_inputs: int, examples: dict[str, torch.Tensor], index: torch.Tensor):
+    """A pixel head's token inputs ``num_token_inputs x [1, n, P, C]`` and pixel maps ``[1, n, 3, H, W]``."""
+    keys = ("tokens", "rendered")[:num_token_inputs]
     return [examples[k][index].float()[None] for k in keys], examples["pixels"][index].float()[None]
 
 
-def _grid(head: ErrorHead, examples: dict[str, torch.Tensor]) -> tuple[int, int]:
+def _grid(patch_size: int, examples: dict[str, torch.Tensor]) -> tuple[int, int]:
     H, W = examples["pixels"].shape[-2:]
-    return H // head.config.patch_size, W // head.config.patch_size
+    return H // patch_size, W // patch_size
 
 
 @torch.no_grad()
+def _predict(
+    head: ErrorHead | DepthRefiner, examples: dict[str, torch.Tensor], batch_size: int
+) -> torch.Tensor:
+    """A pixel head's map of every example view, in batches; ``[V, H, W]``."""
+    head.eval()
+    out, grid, num_views = [], _grid(head.config.patch_size, examples), examples["tokens"].shape[0]
+    for start in range(0, num_views, batch_size):
+        index = torch.arange(start, min(start + batch_size, num_views))
+        tokens, pixels = _head_inputs(head.config.num_token_inputs, examples, index)
+        if isinstance(head, DepthRefiner):
+            out.append(head(tokens, pixels, examples["depth"][index].float()[None], grid=grid)[0])
+        else:
+            out.append(head(tokens, pixels, grid=grid)[0])
+    return torch.cat(out)
+
+
 def predict_log_scale(
     head: ErrorHead, examples: dict[str, torch.Tensor], *, batch_size: int = 64
 ) -> torch.Tensor:
     """The head's ``log b`` of every example view; ``[V, H, W]``."""
-    head.eval()
-    out = []
-    for start in range(0, examples["tokens"].shape[0], batch_size):
-        index = torch.arange(start, min(start + batch_size, examples["tokens"].shape[0]))
-        tokens, pixels = _head_inputs(head, examples, index)
-        out.append(head(tokens, pixels, grid=_grid(head, examples))[0])
-    return torch.cat(out)
+    return _predict(head, examples, batch_size)
 
 
 def error_spearman(log_b: torch.Tensor, examples: dict[str, torch.Tensor]) -> float:
@@ -209,6 +252,46 @@ def error_head_loss(
     return pattern + config.level_weight * laplace_nll(log_b, residual, valid)
 
 
+def _fit(
+    module: nn.Module,
+    num_views: int,
+    loss_of: Callable[[torch.Tensor], torch.Tensor],
+    *,
+    steps: int,
+    lr: float,
+    config: ErrorTrainConfig,
+    evaluate: Callable[[int], dict[str, Any]],
+    log: Callable[[dict[str, Any]], None] | None,
+    log_every: int,
+    loss_key: str,
+) -> list[dict[str, Any]]:
+    """AdamW over random batches of views (``loss_of(index)``), cosine-decayed; the logged rows
+    (the running training loss as ``loss_key``)."""
+    gen = torch.Generator().manual_seed(config.seed)
+    optim = torch.optim.AdamW(module.parameters(), lr=lr, weight_decay=config.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        optim, lambda step: 0.5 * (1.0 + math.cos(math.pi * min(step, steps) / steps))
+    )
+    history, running = [], []
+    for step in range(1, steps + 1):
+        module.train()
+        loss = loss_of(torch.randint(num_views, (config.batch_size,), generator=gen))
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        optim.step()
+        sched.step()
+        running.append(float(loss.detach()))
+        if step % log_every == 0 or step == steps:
+            module.eval()
+            row: dict[str, Any] = {"step": step, loss_key: float(np.mean(running)), **evaluate(step)}
+            running = []
+            history.append(row)
+            if log is not None:
+                log(row)
+    module.eval()
+    return history
+
+
 def train_error_head(
     head: ErrorHead,
     examples: dict[str, torch.Tensor],
@@ -219,38 +302,93 @@ def train_error_head(
     log_every: int = 250,
 ) -> list[dict[str, Any]]:
     """Fit ``head`` in place by :func:`error_head_loss`; the history of logged steps."""
-    gen = torch.Generator().manual_seed(config.seed)
-    optim = torch.optim.AdamW(head.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        optim, lambda step: 0.5 * (1.0 + math.cos(math.pi * min(step, config.steps) / config.steps))
-    )
-    num_views, grid, history, running = examples["tokens"].shape[0], _grid(head, examples), [], []
-    for step in range(1, config.steps + 1):
-        head.train()
-        index = torch.randint(num_views, (config.batch_size,), generator=gen)
-        tokens, pixels = _head_inputs(head, examples, index)
+    grid = _grid(head.config.patch_size, examples)
+
+    def loss_of(index: torch.Tensor) -> torch.Tensor:
+        tokens, pixels = _head_inputs(head.config.num_token_inputs, examples, index)
         log_b = head(tokens, pixels, grid=grid)[0]  # [batch, H, W]
-        loss = error_head_loss(log_b, examples["residual"][index], examples["valid"][index], config=config)
-        optim.zero_grad(set_to_none=True)
-        loss.backward()
-        optim.step()
-        sched.step()
-        running.append(float(loss.detach()))
-        if step % log_every == 0 or step == config.steps:
-            row: dict[str, Any] = {"step": step, "train_nll": float(np.mean(running))}
-            running = []
-            if val_examples is not None:
-                val_log_b = predict_log_scale(head, val_examples)
-                r, valid = val_examples["residual"], val_examples["valid"]
-                row["val_nll"] = float(laplace_nll(val_log_b, r, valid))
-                row["val_nll_free_level"] = float(laplace_nll(val_log_b, r, valid, free_level=True))
-                if step == config.steps:
-                    row["val_spearman"] = error_spearman(val_log_b, val_examples)
-            history.append(row)
-            if log is not None:
-                log(row)
-    head.eval()
-    return history
+        return error_head_loss(log_b, examples["residual"][index], examples["valid"][index], config=config)
+
+    def evaluate(step: int) -> dict[str, Any]:
+        if val_examples is None:
+            return {}
+        val_log_b = predict_log_scale(head, val_examples)
+        r, valid = val_examples["residual"], val_examples["valid"]
+        row = {
+            "val_nll": float(laplace_nll(val_log_b, r, valid)),
+            "val_nll_free_level": float(laplace_nll(val_log_b, r, valid, free_level=True)),
+        }
+        if step == config.steps:
+            row["val_spearman"] = error_spearman(val_log_b, val_examples)
+        return row
+
+    return _fit(
+        head, examples["tokens"].shape[0], loss_of, steps=config.steps, lr=config.lr, config=config,
+        evaluate=evaluate, log=log, log_every=log_every, loss_key="train_nll",
+    )  # fmt: skip
+
+
+def predict_refinement(
+    refiner: DepthRefiner, examples: dict[str, torch.Tensor], *, batch_size: int = 64
+) -> torch.Tensor:
+    """The refiner's correction ``δ`` of every example view's log depth; ``[V, H, W]``."""
+    return _predict(refiner, examples, batch_size)
+
+
+def refined_examples(examples: dict[str, torch.Tensor], delta: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The examples with the refined depth ``d̂ · exp(δ)`` and its residual (``r + δ``); the
+    inputs (tokens, pixel maps) stay the unrefined estimate's, as the pipeline hands them over."""
+    valid = examples["valid"]
+    residual = torch.where(valid, examples["residual"] + delta, torch.zeros_like(delta))
+    return {**examples, "depth": examples["depth"] * delta.exp(), "residual": residual}
+
+
+def aligned_abs_rel(examples: dict[str, torch.Tensor], *, views_per_sample: int = 1) -> float:
+    """The examples' AbsRel as ``z3d eval`` scores it: each view aligned to its GT (IRLS scale and
+    shift, DECISIONS §13), averaged over a sample's views, then over samples."""
+    depth = examples["depth"].double()
+    gt = depth / examples["residual"].double().exp()
+    gt = torch.where(examples["valid"], gt, torch.zeros_like(gt))
+    per_view = evaluate_depth(depth, gt)[ABS_REL]  # [V]
+    return float(per_view.reshape(-1, views_per_sample).mean(dim=1).mean())
+
+
+def train_refiner(
+    refiner: DepthRefiner,
+    examples: dict[str, torch.Tensor],
+    *,
+    config: ErrorTrainConfig,
+    val_examples: dict[str, torch.Tensor] | None = None,
+    log: Callable[[dict[str, Any]], None] | None = None,
+    log_every: int = 250,
+) -> list[dict[str, Any]]:
+    """Fit ``refiner`` in place by :func:`z3d.heads.refine.refine_loss`; the history of logged
+    steps (``val_abs_rel``: the validation views' aligned AbsRel, refined; at the last step also
+    ``val_abs_rel_unrefined``)."""
+    grid = _grid(refiner.config.patch_size, examples)
+
+    def loss_of(index: torch.Tensor) -> torch.Tensor:
+        tokens, pixels = _head_inputs(refiner.config.num_token_inputs, examples, index)
+        depth = examples["depth"][index].float()[None]
+        delta = refiner(tokens, pixels, depth, grid=grid)[0]  # [batch, H, W]
+        return refine_loss(delta, examples["residual"][index], examples["valid"][index])
+
+    def evaluate(step: int) -> dict[str, Any]:
+        if val_examples is None:
+            return {}
+        delta = predict_refinement(refiner, val_examples)
+        row = {
+            "val_loss": float(refine_loss(delta, val_examples["residual"], val_examples["valid"])),
+            "val_abs_rel": aligned_abs_rel(refined_examples(val_examples, delta)),
+        }
+        if step == config.refine_steps:
+            row["val_abs_rel_unrefined"] = aligned_abs_rel(val_examples)
+        return row
+
+    return _fit(
+        refiner, examples["tokens"].shape[0], loss_of, steps=config.refine_steps, lr=config.refine_lr,
+        config=config, evaluate=evaluate, log=log, log_every=log_every, loss_key="train_loss",
+    )  # fmt: skip
 
 
 def _weights_digest(directory: Path) -> str:
@@ -362,7 +500,26 @@ def run_error_training(
         hidden_dim=config.hidden_dim, token_kernel=config.token_kernel, feature_channels=config.feature_channels,
         conv_channels=config.conv_channels,
     )  # fmt: skip
-    result = with_error_head(pipeline, head_config, seed=config.seed)
+    refiner, refine_history = None, []
+    if config.refine:
+        refiner_config = DepthRefinerConfig(
+            token_dim=pipeline.model.config.dit.in_dim, num_token_inputs=config.refine_token_inputs,
+            patch_size=patch, conv_channels=config.refine_conv_channels, dilations=config.refine_dilations,
+        )  # fmt: skip
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(config.seed)
+            refiner = DepthRefiner(refiner_config)
+        log(
+            f"training the depth refiner on {examples['tokens'].shape[0]} views for {config.refine_steps} steps"
+        )
+        refine_history = train_refiner(
+            refiner, examples, config=config, val_examples=val, log=lambda row: log(json.dumps(row))
+        )
+        # the error head describes the refined depth
+        examples = refined_examples(examples, predict_refinement(refiner, examples))
+        if val is not None:
+            val = refined_examples(val, predict_refinement(refiner, val))
+    result = with_error_head(pipeline, head_config, seed=config.seed, refiner=refiner)
     log(f"training the error head on {examples['tokens'].shape[0]} views for {config.steps} steps")
     history = train_error_head(
         result.model.error_head,
@@ -372,11 +529,13 @@ def run_error_training(
         log=lambda row: log(json.dumps(row)),
     )
     with open(out / "history.jsonl", "w") as f:
+        f.writelines(json.dumps({"part": "refiner", **row}) + "\n" for row in refine_history)
         f.writelines(json.dumps(row) + "\n" for row in history)
     result.metadata["error_head_training"] = {
         **identity,
         "views": int(examples["tokens"].shape[0]),
         "history": history,
+        **({"refiner_history": refine_history} if refiner is not None else {}),
     }
     return result.save_pretrained(out / "model")
 
