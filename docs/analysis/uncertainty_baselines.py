@@ -24,7 +24,8 @@ import numpy as np
 import torch
 from scipy.ndimage import distance_transform_edt
 
-from z3d.eval.diagnostics import DiagnosticsConfig, spearman, uncertainty_inputs, view_errors
+from z3d.eval.diagnostics import DiagnosticsConfig, uncertainty_inputs, view_errors
+from z3d.eval.metrics.uncertainty import spearman
 from z3d.eval.runner import target_pixels_seen
 from z3d.pipeline import Z3DPipeline
 

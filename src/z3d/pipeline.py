@@ -780,11 +780,11 @@ class Z3DPipeline:
         error_head = model.error_head if with_mean else None
         refiner = model.refiner if with_mean else None
         # the pixel heads' inputs (the refiner's and the error head's are the same)
-        wants_error = with_mean and (error_head is not None or refiner is not None or return_error_inputs)
+        wants_heads = with_mean and (error_head is not None or refiner is not None or return_error_inputs)
         error_chunks, input_chunks = [], []
         rendered_std = (
             model.standardized_on_cpu(rendered[backbone.target_tap])[0]
-            if wants_error and rendered is not None
+            if wants_heads and rendered is not None
             else None
         )  # [S_tgt, P, C]
 
@@ -827,7 +827,7 @@ class Z3DPipeline:
                 if with_mean:
                     decoded_mean = decode(x0_mean, rendered_chunk)
                     mean_chunks.append(decoded_mean.depth.float().cpu() * scale)
-            if wants_error:
+            if wants_heads:
                 tokens = [x0_mean.float().cpu()]  # [N, s, P, C]
                 if rendered_std is not None:
                     tokens.append(rendered_std[start:stop].expand_as(tokens[0]))

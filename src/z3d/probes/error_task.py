@@ -233,6 +233,13 @@ def predict_log_scale(
     return _predict(head, examples, batch_size)
 
 
+def _gt_depth(examples: dict[str, torch.Tensor], dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """The examples' GT depth ``d̂ / exp(r)`` (the residual is ``log(d̂ / d)`` on the valid pixels),
+    0 off them; ``[V, H, W]``."""
+    gt = examples["depth"].to(dtype) / examples["residual"].to(dtype).exp()
+    return torch.where(examples["valid"], gt, torch.zeros_like(gt))
+
+
 def error_spearman(log_b: torch.Tensor, examples: dict[str, torch.Tensor]) -> float:
     """Spearman of the expected |error| ``b · d̂`` with the |error| ``|d̂ − d|``, per view, averaged.
 
@@ -240,8 +247,7 @@ def error_spearman(log_b: torch.Tensor, examples: dict[str, torch.Tensor]) -> fl
     :func:`z3d.eval.metrics.uncertainty.error_rank_correlation`), on the examples' views.
     """
     depth = examples["depth"]
-    gt = depth / examples["residual"].exp()  # the residual is log(d̂ / d) on the valid pixels
-    return error_rank_correlation(log_b.exp() * depth, depth, gt, examples["valid"])
+    return error_rank_correlation(log_b.exp() * depth, depth, _gt_depth(examples), examples["valid"])
 
 
 def error_head_loss(
@@ -346,10 +352,7 @@ def refined_examples(examples: dict[str, torch.Tensor], delta: torch.Tensor) -> 
 def aligned_abs_rel(examples: dict[str, torch.Tensor], *, views_per_sample: int = 1) -> float:
     """The examples' AbsRel as ``z3d eval`` scores it: each view aligned to its GT (IRLS scale and
     shift, DECISIONS §13), averaged over a sample's views, then over samples."""
-    depth = examples["depth"].double()
-    gt = depth / examples["residual"].double().exp()
-    gt = torch.where(examples["valid"], gt, torch.zeros_like(gt))
-    per_view = evaluate_depth(depth, gt)[ABS_REL]  # [V]
+    per_view = evaluate_depth(examples["depth"].double(), _gt_depth(examples, torch.float64))[ABS_REL]  # [V]
     return float(per_view.reshape(-1, views_per_sample).mean(dim=1).mean())
 
 
@@ -445,7 +448,8 @@ def run_error_training(
 
     out = Path(out)
     pipeline = Z3DPipeline.from_pretrained(z3d)
-    if pipeline.model.config.dit.camera_conditioning != "rays_render" and config.num_token_inputs == 2:
+    token_inputs = max(config.num_token_inputs, config.refine_token_inputs if config.refine else 0)
+    if pipeline.model.config.dit.camera_conditioning != "rays_render" and token_inputs == 2:
         raise ValueError(
             f"{z3d}: a {pipeline.model.config.dit.camera_conditioning!r} model has no rendered view"
         )
