@@ -37,7 +37,8 @@
 # all (a regressor of the conditional mean), z3d_render_one100_s1 (1200 steps:
 # z3d_render_one100_1200_s1; on 600 rooms: world_600 features_1to1_600_6400_render
 # z3d_render_one100_600_s1) (THREADS=2 where one runs alone); the shipped Z3D's error head: z3d_error_head;
-# its depth refiner and error head, fitted on rooms the denoiser never saw: world_600 z3d_refine.
+# its gated depth refiner and error head (the shipped ones), fitted on rooms the denoiser never saw:
+# world_600 z3d_refine (GATE= empty: the ungated refiner of models.md, into error_head_v2).
 # BF16=1 encodes the caches under bf16 autocast (only where the CPU has AMX; fp32 elsewhere).
 # Re-runnable: a finished run (OUT/model/config.json) is skipped, a begun one (a non-empty OUT)
 # resumes from its last checkpoint (from step 0 when it has none: `z3d train` refuses a non-empty
@@ -505,18 +506,23 @@ step_z3d_error_head() {
 
 # The depth refiner and the error head on D600's 400 rooms that D lacks (world_600 first), on the
 # shipped Z3D's denoiser (its examples are the unrefined conditional mean's, whatever heads the
-# model given already has).
+# model given already has). GATE (default 0.1, the shipped refiner's) is its max_view_gap: it
+# corrects only the views whose landed source depth agrees with the decoded one; GATE= (empty)
+# fits the ungated refiner, which models.md did not ship, into error_head_v2.
 DU=${DU:-data/toy112_unseen}
 step_z3d_refine() {
-  [[ -f $R/error_head_v2/model/config.json ]] && { echo "skip $R/error_head_v2 (finished)"; return; }
+  local gate=${GATE-0.1} name=error_head_v3
+  [[ -z $gate ]] && name=error_head_v2
+  [[ -f $R/$name/model/config.json ]] && { echo "skip $R/$name (finished)"; return; }
   mkdir -p "$DU/train"
   cp "$D600/ATTRIBUTION.md" "$DU/" 2>/dev/null || true
   for i in $(seq 200 599); do
     scene=$(printf "train_s0_%05d" "$i")
     ln -sfn "$(realpath --relative-to="$DU/train" "$D600/train/$scene")" "$DU/train/$scene"
   done
-  timed error_head_v2 z3d train z3d-error --z3d "${Z3D:-toy}" --data "$DU" \
-    --val-data "${DV:-data/toy112_val}" --out "$R/error_head_v2" --set max_per_scene=2 --set refine=true \
+  timed "$name" z3d train z3d-error --z3d "${Z3D:-toy}" --data "$DU" \
+    --val-data "${DV:-data/toy112_val}" --out "$R/$name" --set max_per_scene=2 --set refine=true \
+    ${gate:+--set refine_max_view_gap=$gate} \
     --threads "${THREADS:-2}"
 }
 

@@ -192,3 +192,26 @@ def test_error_head_step_fits_the_shipped_model_and_skips_a_finished_run(env: di
     (model / "config.json").write_text("{}")
     result, again = _run(env, "z3d_error_head")
     assert result.returncode == 0 and again == calls and "finished" in result.stdout
+
+
+def test_refine_step_fits_the_gated_refiner_on_the_unseen_rooms_or_the_ungated_one(
+    env: dict[str, str], tmp_path: Path
+) -> None:
+    d600 = tmp_path / "d600" / "train"
+    for i in range(600):
+        (d600 / f"train_s0_{i:05d}").mkdir(parents=True)
+    env = {**env, "D600": str(tmp_path / "d600"), "DU": str(tmp_path / "unseen")}
+    result, calls = _run(env, "z3d_refine")
+    assert result.returncode == 0, result.stderr
+    assert calls == [
+        f"train z3d-error --z3d toy --data {env['DU']} --val-data data/toy112_val --out {env['R']}/error_head_v3 "
+        "--set max_per_scene=2 --set refine=true --set refine_max_view_gap=0.1 --threads 2"
+    ]
+    linked = sorted(p.name for p in (tmp_path / "unseen" / "train").iterdir())
+    assert len(linked) == 400 and linked[0] == "train_s0_00200" and linked[-1] == "train_s0_00599"
+    Path(env["Z3D_CALLS"]).unlink()
+    result, calls = _run({**env, "GATE": ""}, "z3d_refine")
+    assert result.returncode == 0, result.stderr
+    assert (
+        len(calls) == 1 and f"--out {env['R']}/error_head_v2 " in calls[0] and "max_view_gap" not in calls[0]
+    )

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from z3d.heads.error import error_pixel_inputs
-from z3d.heads.refine import DELTA_RANGE, DepthRefiner, DepthRefinerConfig, refine_loss
+from z3d.heads.refine import MAX_DELTA, DepthRefiner, DepthRefinerConfig, refine_loss, view_gap
 
 
 def _refiner(**kw) -> DepthRefiner:
@@ -58,7 +58,7 @@ def test_refiner_does_not_depend_on_the_depths_units_and_reads_its_tokens() -> N
     torch.testing.assert_close(refiner(tokens, pixels, 1000.0 * depth, grid=(3, 5)), delta, atol=1e-4, rtol=0)
     other = [tokens[0], torch.randn(2, 1, 15, 8)]
     assert not torch.allclose(refiner(other, pixels, depth, grid=(3, 5)), delta)
-    assert float(delta.abs().max()) <= DELTA_RANGE[1]
+    assert float(delta.abs().max()) <= MAX_DELTA
     with pytest.raises(ValueError, match="token inputs"):
         refiner(tokens[:1], pixels, depth, grid=(3, 5))
 
@@ -71,6 +71,27 @@ def test_refiner_config_refuses_bad_values() -> None:
     with pytest.raises(ValueError, match="conv_channels"):
         DepthRefinerConfig(token_dim=8, conv_channels=0)
     assert DepthRefinerConfig(token_dim=8, dilations=[1, 2]).dilations == (1, 2)  # from JSON lists
+    for bound in (0, -0.1, MAX_DELTA + 0.5, True, "0.1"):
+        with pytest.raises(ValueError, match="max_delta"):
+            DepthRefinerConfig(token_dim=8, max_delta=bound)
+    for gap in (0, -1.0, False):
+        with pytest.raises(ValueError, match="max_view_gap"):
+            DepthRefinerConfig(token_dim=8, max_view_gap=gap)
+
+
+@torch.no_grad()
+def test_refiner_bounds_its_correction_by_max_delta() -> None:
+    depth, pixels = _inputs()
+    free, bounded = _refiner(), _refiner(max_delta=0.05)
+    bounded.load_state_dict(free.state_dict())  # the same weights, another bound
+    for refiner in (free, bounded):
+        with torch.no_grad():
+            for p in refiner.conv_out.parameters():
+                p.normal_(std=2.0, generator=torch.Generator().manual_seed(1))
+    wide = free([], pixels, depth, grid=(3, 5))
+    narrow = bounded([], pixels, depth, grid=(3, 5))
+    assert float(wide.abs().max()) > 0.05  # the unbounded correction goes further
+    torch.testing.assert_close(narrow, wide.clamp(-0.05, 0.05))
 
 
 def test_refine_loss_ignores_each_views_level_and_scores_the_rest() -> None:
@@ -86,3 +107,30 @@ def test_refine_loss_ignores_each_views_level_and_scores_the_rest() -> None:
     # pixels off the valid mask do not count
     noisy = torch.where(valid, zero, torch.full_like(zero, 5.0))
     torch.testing.assert_close(refine_loss(noisy, residual, valid), base)
+
+
+def test_view_gap_is_the_mean_landed_gap_and_inf_where_nothing_landed() -> None:
+    depth = torch.ones(3, 1, 4, 4)
+    landed = torch.zeros(3, 1, 4, 4)
+    landed[0, 0, :2] = 1.0 / 1.1  # half the view landed, log gap log 1.1 there
+    landed[1] = torch.exp(torch.tensor(3.0))  # all landed, the gap clamped to 1
+    pixels = error_pixel_inputs(depth, torch.ones_like(depth), landed)
+    gap = view_gap(pixels)  # [3, 1]
+    torch.testing.assert_close(gap[:2, 0], torch.tensor([torch.tensor(1.1).log().item(), 1.0]))
+    assert gap[2, 0] == float("inf")
+
+
+@torch.no_grad()
+def test_refiner_with_a_view_gap_corrects_only_the_views_whose_sources_agree() -> None:
+    torch.manual_seed(0)
+    depth, _ = _inputs()
+    landed = torch.stack([depth[0] * 1.02, depth[1] * 2.0])  # view 0 agrees with its sources, view 1 not
+    pixels = error_pixel_inputs(depth, 1.0 + depth, landed)
+    free = _perturbed(_refiner())
+    gated = _refiner(max_view_gap=0.1)
+    gated.load_state_dict(free.state_dict())
+    wide, narrow = free([], pixels, depth, grid=(3, 5)), gated([], pixels, depth, grid=(3, 5))
+    torch.testing.assert_close(narrow[0], wide[0])
+    assert bool((narrow[1] == 0).all()) and float(wide[1].abs().max()) > 0
+    none_landed = error_pixel_inputs(depth, 1.0 + depth, torch.zeros_like(depth))
+    assert bool((gated([], none_landed, depth, grid=(3, 5)) == 0).all())

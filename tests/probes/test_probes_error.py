@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import pytest
 import torch
@@ -130,10 +131,16 @@ def test_refiner_fitting_lowers_its_loss_and_the_run_carries_both_heads(
     z3d_dir = tmp_path / "z3d"
     render_z3d.save_pretrained(z3d_dir)
     run = ErrorTrainConfig(protocols=("1to1",), split="test", max_per_scene=1, steps=4, batch_size=2,
-                           refine=True, refine_steps=6, refine_conv_channels=4)  # fmt: skip
+                           refine=True, refine_steps=6, refine_conv_channels=4, refine_max_delta=0.3,
+                           refine_max_view_gap=0.5)  # fmt: skip
+    with pytest.raises(ValueError, match="max_delta"):  # refused before collecting: nothing written
+        run_error_training(z3d_dir, eval_world, tmp_path / "bad", config=replace(run, refine_max_delta=3.0),
+                           log=lambda _: None)  # fmt: skip
+    assert not (tmp_path / "bad").exists()
     model_dir = run_error_training(z3d_dir, eval_world, tmp_path / "run", config=run, log=lambda _: None)
     loaded = Z3DPipeline.from_pretrained(model_dir)
     assert loaded.model.refiner is not None and loaded.model.refiner.config.conv_channels == 4
+    assert loaded.model.refiner.config.max_delta == 0.3 and loaded.model.refiner.config.max_view_gap == 0.5
     assert loaded.model.error_head is not None
     assert (
         "refiner_history"

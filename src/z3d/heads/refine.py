@@ -30,9 +30,9 @@ from einops import rearrange
 from z3d.heads.error import NUM_PIXEL_INPUTS
 from z3d.utils.shapes import check_shapes
 
-__all__ = ["DELTA_RANGE", "DepthRefiner", "DepthRefinerConfig", "refine_loss"]
+__all__ = ["MAX_DELTA", "DepthRefiner", "DepthRefinerConfig", "refine_loss", "view_gap"]
 
-DELTA_RANGE = (-2.0, 2.0)  # the correction's log-depth bound: a factor e² either way
+MAX_DELTA = 2.0  # the largest bound of the correction's log depth: a factor e² either way
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -48,6 +48,16 @@ class DepthRefinerConfig:
         feature_channels: maps per pixel the tokens contribute.
         conv_channels: width of the pixel convolutions.
         dilations: one residual 3×3 convolution per entry, with that dilation.
+        max_delta: the bound of ``|δ|`` (log depth; 0 < ``max_delta`` <= ``MAX_DELTA``). A
+            small bound keeps the correction from following a wrong landed depth far, which is
+            where a refiner fitted on the training furniture goes wrong on new furniture
+            (models.md, "The depth refiner").
+        max_view_gap: correct a view only where its landed source points agree with its depth:
+            the mean ``|log(d̂ / landed)|`` (clamped to 1, as in the pixel maps) over its landed
+            pixels below this; a view with none landed is left as it is. None: every view.
+            Where they disagree the sources (the 3DFM's depth of furniture it has not seen, an
+            occluder) are not to be followed, and the refiner, which learns to follow them, is
+            off for the whole view. It also trains on the views it corrects only.
     """
 
     token_dim: int
@@ -57,6 +67,8 @@ class DepthRefinerConfig:
     feature_channels: int = 8
     conv_channels: int = 16
     dilations: tuple[int, ...] = (2, 4, 1)
+    max_delta: float = MAX_DELTA
+    max_view_gap: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("token_dim", "patch_size", "hidden_dim", "feature_channels", "conv_channels"):
@@ -73,6 +85,19 @@ class DepthRefinerConfig:
                 f"DepthRefinerConfig.dilations: expected integers from 1 to 16, got {self.dilations!r}"
             )
         object.__setattr__(self, "dilations", dilations)
+        bound = self.max_delta
+        if isinstance(bound, bool) or not isinstance(bound, (int, float)) or not 0 < bound <= MAX_DELTA:
+            raise ValueError(
+                f"DepthRefinerConfig.max_delta: expected a number in (0, {MAX_DELTA}], got {bound!r}"
+            )
+        object.__setattr__(self, "max_delta", float(bound))
+        gap = self.max_view_gap
+        if gap is not None:
+            if isinstance(gap, bool) or not isinstance(gap, (int, float)) or not gap > 0:
+                raise ValueError(
+                    f"DepthRefinerConfig.max_view_gap: expected a number > 0 or None, got {gap!r}"
+                )
+            object.__setattr__(self, "max_view_gap", float(gap))
 
 
 class DepthRefiner(nn.Module):
@@ -108,7 +133,7 @@ class DepthRefiner(nn.Module):
         *,
         grid: tuple[int, int],
     ) -> torch.Tensor:
-        """``δ`` per pixel, clamped to ``DELTA_RANGE``; the refined depth is ``depth · exp(δ)``.
+        """``δ`` per pixel, clamped to ``±max_delta``; the refined depth is ``depth · exp(δ)``.
 
         The depth enters as its log less each view's mean, so ``δ`` does not depend on the
         depth's units.
@@ -143,7 +168,23 @@ class DepthRefiner(nn.Module):
         for conv in self.convs:
             x = x + F.gelu(conv(x))
         delta = self.conv_out(x)  # [B·S, 1, H, W]
-        return delta.clamp(*DELTA_RANGE).reshape(B, S, h * p, w * p)
+        bound = self.config.max_delta
+        delta = delta.clamp(-bound, bound).reshape(B, S, h * p, w * p)
+        if self.config.max_view_gap is not None:
+            delta = delta * (view_gap(pixels) < self.config.max_view_gap)[..., None, None]
+        return delta
+
+
+def view_gap(pixels: torch.Tensor) -> torch.Tensor:
+    """Each view's mean ``|clamped log(d̂ / landed)|`` over its landed pixels; +inf where none landed.
+
+    Shapes:
+        pixels ``[..., 3, H, W]`` (:func:`z3d.heads.error.error_pixel_inputs`) -> ``[...]``.
+    """
+    landed = (pixels[..., 0, :, :] > 0.5).float()
+    count = landed.sum(dim=(-2, -1))
+    total = (pixels[..., 2, :, :].float().abs() * landed).sum(dim=(-2, -1))
+    return torch.where(count > 0, total / count.clamp_min(1.0), torch.full_like(total, float("inf")))
 
 
 def refine_loss(delta: torch.Tensor, residual: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:

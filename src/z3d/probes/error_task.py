@@ -41,7 +41,7 @@ from z3d.eval.metrics.names import ABS_REL
 from z3d.eval.metrics.uncertainty import error_rank_correlation
 from z3d.eval.runner import EvalConfig, iter_samples, sample_seed
 from z3d.heads.error import ErrorHead, ErrorHeadConfig, laplace_nll
-from z3d.heads.refine import DepthRefiner, DepthRefinerConfig, refine_loss
+from z3d.heads.refine import MAX_DELTA, DepthRefiner, DepthRefinerConfig, refine_loss
 from z3d.model import Z3DModel, source_depth_scale
 from z3d.pipeline import Z3DPipeline
 from z3d.utils.config import config_from_dict, config_to_dict
@@ -86,9 +86,10 @@ class ErrorTrainConfig:
             carries both. Off: the error head alone, on the conditional mean as decoded.
         refine_steps / refine_lr: its AdamW steps (batches of ``batch_size`` views) and
             learning rate, decayed by a cosine to 0.
-        refine_token_inputs / refine_conv_channels / refine_dilations: the refiner
-            (:class:`z3d.heads.refine.DepthRefinerConfig`; 0 token inputs: the pixel maps and
-            the depth alone).
+        refine_token_inputs / refine_conv_channels / refine_dilations / refine_max_delta /
+            refine_max_view_gap: the refiner (:class:`z3d.heads.refine.DepthRefinerConfig`; 0
+            token inputs: the pixel maps and the depth alone; ``max_delta`` the bound of its
+            log-depth correction; ``max_view_gap`` the views it corrects, None: all).
     """
 
     protocols: tuple[str, ...] = ("1to1", "2to4")
@@ -112,6 +113,8 @@ class ErrorTrainConfig:
     refine_token_inputs: int = 0
     refine_conv_channels: int = 16
     refine_dilations: tuple[int, ...] = (2, 4, 1)
+    refine_max_delta: float = MAX_DELTA
+    refine_max_view_gap: float | None = None
 
 
 def with_error_head(
@@ -453,6 +456,14 @@ def run_error_training(
         raise ValueError(
             f"{z3d}: a {pipeline.model.config.dit.camera_conditioning!r} model has no rendered view"
         )
+    refiner_config = None  # made before collecting, so that a bad setting fails at once
+    if config.refine:
+        refiner_config = DepthRefinerConfig(
+            token_dim=pipeline.model.config.dit.in_dim, num_token_inputs=config.refine_token_inputs,
+            patch_size=pipeline.model.backbone.patch_size, conv_channels=config.refine_conv_channels,
+            dilations=config.refine_dilations, max_delta=config.refine_max_delta,
+            max_view_gap=config.refine_max_view_gap,
+        )  # fmt: skip
     z3d_dir, _ = resolve_pipeline(z3d)
     identity = {
         "z3d": str(z3d), "z3d_weights_md5": _weights_digest(Path(z3d_dir)), "data": str(data),
@@ -505,11 +516,7 @@ def run_error_training(
         conv_channels=config.conv_channels,
     )  # fmt: skip
     refiner, refine_history = None, []
-    if config.refine:
-        refiner_config = DepthRefinerConfig(
-            token_dim=pipeline.model.config.dit.in_dim, num_token_inputs=config.refine_token_inputs,
-            patch_size=patch, conv_channels=config.refine_conv_channels, dilations=config.refine_dilations,
-        )  # fmt: skip
+    if refiner_config is not None:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(config.seed)
             refiner = DepthRefiner(refiner_config)
