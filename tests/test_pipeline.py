@@ -499,6 +499,8 @@ def test_error_head_reports_the_expected_error_of_the_conditional_mean_and_round
 
 def test_refiner_corrects_the_conditional_mean_before_the_error_head_and_round_trips(tmp_path) -> None:
     """depth = d̂ · exp(δ(error_inputs)); depth_error = b · that depth; the samples are the refiner-less model's."""
+    import dataclasses
+
     from z3d.heads.error import ErrorHeadConfig
     from z3d.heads.refine import DepthRefiner, DepthRefinerConfig
     from z3d.probes.error_task import with_error_head
@@ -532,10 +534,18 @@ def test_refiner_corrects_the_conditional_mean_before_the_error_head_and_round_t
     torch.testing.assert_close(
         pred.depth_samples, ref.depth_samples
     )  # the refiner reads the conditional mean only
+    assert pred.refined is not None and pred.refined.tolist() == [True, True] and ref.refined is None
     samples = pipe(images, **call, **{**kw, "point_estimate": "samples"})
     torch.testing.assert_close(
         samples.depth, plain(images, **call, **{**kw, "point_estimate": "samples"}).depth
     )
+    assert samples.refined is None  # the refiner reads the conditional mean only
+    # gated so tightly that no view's sources agree: every view left as it is, and said so
+    tight = DepthRefiner(dataclasses.replace(refiner.config, max_view_gap=1e-9))
+    tight.load_state_dict(refiner.state_dict())
+    gated = with_error_head(plain, head, seed=3, refiner=tight)(images, **call, **kw)
+    assert gated.refined.tolist() == [False, False]
+    torch.testing.assert_close(gated.depth, ref.depth)
     pipe.save_pretrained(tmp_path / "with_refiner")
     loaded = type(pipe).from_pretrained(tmp_path / "with_refiner", mixed_precision="no")
     assert loaded.model.config.refiner == refiner.config

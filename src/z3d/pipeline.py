@@ -123,6 +123,10 @@ class Z3DPrediction:
             (caller's units; ``b`` the Laplace scale of the log-depth error,
             :mod:`z3d.heads.error`), averaged over samples' noises and with ``mirror_average``
             over both passes; else None.
+        refined: with a ``Z3DConfig.refiner`` and the conditional mean, whether it corrected each
+            target (with ``max_view_gap``, those whose landed source depth agrees with the
+            decoded one; for any sample's noise and, with ``mirror_average``, in either pass);
+            else None.
         error_inputs: only with ``return_error_inputs=True``: what the error head reads, and
             the decoded conditional mean it describes (for training it).
 
@@ -130,7 +134,7 @@ class Z3DPrediction:
         depth, depth_std, depth_conf, reprojected_depth [S_tgt, H, W]; depth_samples [N, S_tgt, H, W];
         targets_K [S_tgt, 3, 3]; targets_cam_from_world [S_tgt, 4, 4];
         source_depth, source_depth_conf [S_src, H, W]; source_cam_from_world [S_src, 4, 4];
-        source_K [S_src, 3, 3]; depth_error [S_tgt, H, W].
+        source_K [S_src, 3, 3]; depth_error [S_tgt, H, W]; refined [S_tgt] (bool).
     """
 
     depth: torch.Tensor
@@ -148,6 +152,7 @@ class Z3DPrediction:
     image_size: tuple[int, int]
     reprojected_depth: torch.Tensor
     depth_error: torch.Tensor | None = None
+    refined: torch.Tensor | None = None
     error_inputs: ErrorInputs | None = None
 
 
@@ -669,7 +674,12 @@ class Z3DPipeline:
         error = None
         if pred.depth_error is not None and mirrored.depth_error is not None:
             error = 0.5 * (pred.depth_error + mirrored.depth_error.flip(-1))
-        return replace(pred, depth=0.5 * (pred.depth + mirrored.depth.flip(-1)), depth_error=error)
+        refined = pred.refined
+        if refined is not None and mirrored.refined is not None:
+            refined = refined | mirrored.refined
+        return replace(
+            pred, depth=0.5 * (pred.depth + mirrored.depth.flip(-1)), depth_error=error, refined=refined
+        )
 
     @torch.no_grad()
     def _pixel_head(
@@ -781,7 +791,7 @@ class Z3DPipeline:
         refiner = model.refiner if with_mean else None
         # the pixel heads' inputs (the refiner's and the error head's are the same)
         wants_heads = with_mean and (error_head is not None or refiner is not None or return_error_inputs)
-        error_chunks, input_chunks = [], []
+        error_chunks, input_chunks, refined_chunks = [], [], []
         rendered_std = (
             model.standardized_on_cpu(rendered[backbone.target_tap])[0]
             if wants_heads and rendered is not None
@@ -838,6 +848,7 @@ class Z3DPipeline:
                     input_chunks.append(([t[0] for t in tokens], pixels[0], mean_chunks[-1][0]))
                 if refiner is not None:
                     mean_chunks[-1] = self._pixel_head("refiner", tokens, pixels, mean_chunks[-1], grid=grid)
+                    refined_chunks.append(refiner.corrects(pixels).cpu())  # [N, s]
                 if error_head is not None:
                     error_chunks.append(
                         self._pixel_head("error_head", tokens, pixels, mean_chunks[-1], grid=grid)
@@ -885,6 +896,7 @@ class Z3DPipeline:
             image_size=(int(samples.shape[-2]), int(samples.shape[-1])),
             reprojected_depth=reprojected,
             depth_error=torch.cat(error_chunks, dim=1).mean(dim=0) if error_chunks else None,
+            refined=torch.cat(refined_chunks, dim=1).any(dim=0) if refined_chunks else None,
             error_inputs=error_inputs,
         )
 

@@ -332,3 +332,4 @@ def test_a_model_with_an_error_head_writes_the_expected_error(setup, tmp_path):
         )
         np.testing.assert_allclose(error, np.exp(-2.0) * depth, rtol=1e-5)  # the head's constant start
         assert row["mean_expected_error"] == pytest.approx(float(error.mean()), rel=1e-5)
+        assert "refined" not in row  # no depth refiner in this model

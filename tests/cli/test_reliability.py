@@ -516,7 +516,7 @@ def test_11_png_beyond_range_is_zero_and_16bit_sources_keep_their_range(tmp_path
 
     depth = torch.tensor([[[1.0, 70.0], [2.0, 0.0]]])  # 70 m > 65.535 m at png_scale 1000
     pred = type("P", (), {})()
-    pred.depth, pred.depth_std, pred.depth_error = depth, None, None
+    pred.depth, pred.depth_std, pred.depth_error, pred.refined = depth, None, None, None
     pred.targets_cam_from_world, pred.targets_K = torch.eye(4)[None], torch.eye(3)[None]
     pred.image_size, pred.scale, pred.scale_source = (2, 2), 1.0, "3dfm"
     pred.source_cam_from_world, pred.source_K = torch.eye(4)[None], torch.eye(3)[None]

@@ -132,5 +132,6 @@ def test_refiner_with_a_view_gap_corrects_only_the_views_whose_sources_agree() -
     wide, narrow = free([], pixels, depth, grid=(3, 5)), gated([], pixels, depth, grid=(3, 5))
     torch.testing.assert_close(narrow[0], wide[0])
     assert bool((narrow[1] == 0).all()) and float(wide[1].abs().max()) > 0
+    assert gated.corrects(pixels)[:, 0].tolist() == [True, False] and bool(free.corrects(pixels).all())
     none_landed = error_pixel_inputs(depth, 1.0 + depth, torch.zeros_like(depth))
     assert bool((gated([], none_landed, depth, grid=(3, 5)) == 0).all())

@@ -401,6 +401,8 @@ def write_outputs(
             np.save(directory / files["error_npy"], error)
             Image.fromarray(colorize(error, valid=valid)).save(directory / files["error_png"])
             row["mean_expected_error"] = float(error[valid].mean()) if valid.any() else float("nan")
+        if prediction.refined is not None:  # whether the depth refiner corrected this target
+            row["refined"] = bool(prediction.refined[idx])
         world_from_cam = invert_rigid(prediction.targets_cam_from_world[idx].double())
         points = unproject_depth(
             torch.from_numpy(depth).double(),
@@ -438,12 +440,13 @@ def print_summary(rows: list[dict[str, Any]], prediction, out: Path) -> None:
     from rich.table import Table
 
     table = Table(title=f"z3d predict -> {out}  (scale: {prediction.scale_source}, x{prediction.scale:.4g})")
-    for col in ("target", "size", "depth min", "median", "max", "mean std", "mean exp. error"):
+    for col in ("target", "size", "depth min", "median", "max", "mean std", "mean exp. error", "refined"):
         table.add_column(col, justify="left" if col == "target" else "right")
     H, W = prediction.image_size
     for row in rows:
         d = row["depth"] or [float("nan")] * 3
         std = f"{row['mean_std']:.4g}" if "mean_std" in row else "-"
         error = f"{row['mean_expected_error']:.4g}" if "mean_expected_error" in row else "-"
-        table.add_row(row["name"], f"{W}x{H}", *(f"{v:.4g}" for v in d), std, error)
+        refined = ("yes" if row["refined"] else "no") if "refined" in row else "-"
+        table.add_row(row["name"], f"{W}x{H}", *(f"{v:.4g}" for v in d), std, error, refined)
     Console().print(table)

@@ -171,8 +171,19 @@ class DepthRefiner(nn.Module):
         bound = self.config.max_delta
         delta = delta.clamp(-bound, bound).reshape(B, S, h * p, w * p)
         if self.config.max_view_gap is not None:
-            delta = delta * (view_gap(pixels) < self.config.max_view_gap)[..., None, None]
+            delta = delta * self.corrects(pixels)[..., None, None]
         return delta
+
+    def corrects(self, pixels: torch.Tensor) -> torch.Tensor:
+        """Which views the refiner corrects: all without ``max_view_gap``, else those whose
+        :func:`view_gap` is below it.
+
+        Shapes:
+            pixels ``[..., 3, H, W]`` -> bool ``[...]``.
+        """
+        if self.config.max_view_gap is None:
+            return torch.ones(pixels.shape[:-3], dtype=torch.bool, device=pixels.device)
+        return view_gap(pixels) < self.config.max_view_gap
 
 
 def view_gap(pixels: torch.Tensor) -> torch.Tensor:
