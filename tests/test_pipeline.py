@@ -76,6 +76,15 @@ def _K(num: int, W: int = 56, H: int = 42) -> torch.Tensor:
     return K.expand(num, 3, 3).clone()
 
 
+def _pixel_head_call() -> tuple[torch.Tensor, dict, dict]:
+    """One source image, its camera and two square targets, and the conditional mean's options:
+    the call the pixel heads' tests make."""
+    images = torch.rand(1, 3, 56, 56, generator=torch.Generator().manual_seed(1))
+    cams, K = _cameras(3), _K(2, W=56, H=56)
+    call = dict(targets_cam_from_world=cams[1:], targets_K=K, source_cam_from_world=cams[:1])
+    return images, call, dict(num_steps=2, seed=4, metric_scale=2.0, point_estimate="conditional_mean")
+
+
 def test_smoke(pipe, image_paths):
     pred = pipe(image_paths[:1], targets_cam_from_world=_cameras(1), targets_K=_K(1), num_steps=2)
     assert pred.depth.shape == (1, 42, 56) and torch.isfinite(pred.depth).all() and (pred.depth > 0).all()
@@ -466,10 +475,7 @@ def test_error_head_reports_the_expected_error_of_the_conditional_mean_and_round
     with torch.no_grad():
         for p in pipe.model.error_head.conv2.parameters():  # off its constant start
             p.normal_(generator=torch.Generator().manual_seed(2))
-    images = torch.rand(1, 3, 56, 56, generator=torch.Generator().manual_seed(1))
-    cams, K = _cameras(3), _K(2, W=56, H=56)
-    kw = dict(num_steps=2, seed=4, metric_scale=2.0, point_estimate="conditional_mean")
-    call = dict(targets_cam_from_world=cams[1:], targets_K=K, source_cam_from_world=cams[:1])
+    images, call, kw = _pixel_head_call()
     pred = pipe(images, **call, **kw, return_error_inputs=True)
     ref = plain(images, **call, **kw)
     torch.testing.assert_close(pred.depth, ref.depth)  # the head never changes the depth
@@ -515,10 +521,7 @@ def test_refiner_corrects_the_conditional_mean_before_the_error_head_and_round_t
             p.normal_(std=0.05, generator=torch.Generator().manual_seed(2))
     head = ErrorHeadConfig(token_dim=64, patch_size=14, hidden_dim=16)
     pipe = with_error_head(plain, head, seed=3, refiner=refiner)
-    images = torch.rand(1, 3, 56, 56, generator=torch.Generator().manual_seed(1))
-    cams, K = _cameras(3), _K(2, W=56, H=56)
-    kw = dict(num_steps=2, seed=4, metric_scale=2.0, point_estimate="conditional_mean")
-    call = dict(targets_cam_from_world=cams[1:], targets_K=K, source_cam_from_world=cams[:1])
+    images, call, kw = _pixel_head_call()
     pred = pipe(images, **call, **kw, return_error_inputs=True)
     ref = plain(images, **call, **kw)
     inputs = pred.error_inputs

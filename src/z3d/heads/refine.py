@@ -85,19 +85,20 @@ class DepthRefinerConfig:
                 f"DepthRefinerConfig.dilations: expected integers from 1 to 16, got {self.dilations!r}"
             )
         object.__setattr__(self, "dilations", dilations)
-        bound = self.max_delta
-        if isinstance(bound, bool) or not isinstance(bound, (int, float)) or not 0 < bound <= MAX_DELTA:
+        bound, gap = self.max_delta, self.max_view_gap
+        if not (_is_number(bound) and 0 < bound <= MAX_DELTA):
             raise ValueError(
                 f"DepthRefinerConfig.max_delta: expected a number in (0, {MAX_DELTA}], got {bound!r}"
             )
+        if gap is not None and not (_is_number(gap) and gap > 0):
+            raise ValueError(f"DepthRefinerConfig.max_view_gap: expected a number > 0 or None, got {gap!r}")
         object.__setattr__(self, "max_delta", float(bound))
-        gap = self.max_view_gap
-        if gap is not None:
-            if isinstance(gap, bool) or not isinstance(gap, (int, float)) or not gap > 0:
-                raise ValueError(
-                    f"DepthRefinerConfig.max_view_gap: expected a number > 0 or None, got {gap!r}"
-                )
-            object.__setattr__(self, "max_view_gap", float(gap))
+        object.__setattr__(self, "max_view_gap", None if gap is None else float(gap))
+
+
+def _is_number(value: object) -> bool:
+    """An int or a float (not a bool)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 class DepthRefiner(nn.Module):
