@@ -1,4 +1,5 @@
-"""The depth refiner: its start, its reach, its invariance to the depth's units, and its loss."""
+"""The depth refiner: its start, its reach, its invariance to the depth's units, its fill maps and
+coarse branch, and its loss."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import pytest
 import torch
 
 from z3d.heads.error import error_pixel_inputs
-from z3d.heads.refine import MAX_DELTA, DepthRefiner, DepthRefinerConfig, refine_loss, view_gap
+from z3d.heads.refine import MAX_DELTA, DepthRefiner, DepthRefinerConfig, fill_inputs, refine_loss, view_gap
 
 
 def _refiner(**kw) -> DepthRefiner:
@@ -77,6 +78,10 @@ def test_refiner_config_refuses_bad_values() -> None:
     for gap in (0, -1.0, False):
         with pytest.raises(ValueError, match="max_view_gap"):
             DepthRefinerConfig(token_dim=8, max_view_gap=gap)
+    with pytest.raises(ValueError, match="coarse_dilations"):
+        DepthRefinerConfig(token_dim=8, coarse_dilations=(1, 17))
+    with pytest.raises(ValueError, match="fill_inputs"):
+        DepthRefinerConfig(token_dim=8, fill_inputs=1)
 
 
 @torch.no_grad()
@@ -135,3 +140,45 @@ def test_refiner_with_a_view_gap_corrects_only_the_views_whose_sources_agree() -
     assert gated.corrects(pixels)[:, 0].tolist() == [True, False] and bool(free.corrects(pixels).all())
     none_landed = error_pixel_inputs(depth, 1.0 + depth, torch.zeros_like(depth))
     assert bool((gated([], none_landed, depth, grid=(3, 5)) == 0).all())
+
+
+def test_fill_inputs_read_the_nearest_landed_pixels_gap_and_distance() -> None:
+    depth = torch.ones(2, 1, 6, 9)
+    landed = torch.zeros(2, 1, 6, 9)
+    landed[0, 0, 2, 1] = 1.0 / 1.2  # two landed pixels: gap log 1.2 on the left, -log 1.5 on the right
+    landed[0, 0, 2, 7] = 1.5
+    pixels = error_pixel_inputs(depth, torch.ones_like(depth), landed)
+    fill = fill_inputs(pixels)  # [2, 1, 2, 6, 9]
+    assert fill.shape == (2, 1, 2, 6, 9)
+    gap, distance = fill[0, 0, 0], fill[0, 0, 1] * torch.tensor(9.0).log1p()  # log1p(max(H, W))
+    torch.testing.assert_close(gap[:, :4], torch.full((6, 4), torch.tensor(1.2).log().item()))
+    torch.testing.assert_close(gap[:, 5:], torch.full((6, 4), -torch.tensor(1.5).log().item()))
+    assert float(distance[2, 1]) == 0.0 and float(distance[2, 7]) == 0.0
+    corner = torch.tensor(float((9 + 9) ** 0.5)).log1p()  # 3 down and 3 across from either
+    torch.testing.assert_close(distance[5, 4], corner)
+    assert bool((fill[1, 0, 0] == 0).all()) and bool((fill[1, 0, 1] == 1).all())  # nothing landed
+
+
+@torch.no_grad()
+def test_refiner_with_fill_inputs_and_a_coarse_branch_reaches_the_whole_view() -> None:
+    torch.manual_seed(0)
+    depth = 1.0 + torch.rand(1, 1, 24, 40, generator=torch.Generator().manual_seed(0))
+    landed = torch.zeros_like(depth)
+    landed[..., :, :4] = depth[..., :, :4] * 1.1  # only a strip on the left landed
+    pixels = error_pixel_inputs(depth, torch.ones_like(depth), landed)
+    for kw in ({"fill_inputs": True}, {"coarse_dilations": (1, 2)}):
+        refiner = _refiner(**kw)
+        assert bool((refiner([], pixels, depth, grid=(6, 10)) == 0).all())  # still starts as the identity
+        _perturbed(refiner)
+        with torch.no_grad():  # a non-zero coarse branch, as training would make it
+            for conv in refiner.coarse_convs:
+                conv.weight.normal_(std=0.3, generator=torch.Generator().manual_seed(2))
+        base = refiner([], pixels, depth, grid=(6, 10))
+        moved = pixels.clone()
+        moved[..., 2, :, :4] *= -1.0  # the landed strip's gap flips sign
+        changed = (refiner([], moved, depth, grid=(6, 10)) - base).abs()[0, 0] > 1e-7  # [H, W]
+        # past the fine convolutions' 9 pixels of reach: the fill maps or the coarse branch
+        assert bool(changed[:, 20:].any()), kw
+    # the shipped state dict (no coarse branch) still loads strictly
+    plain = _refiner()
+    assert set(_refiner(fill_inputs=True).state_dict()) == set(plain.state_dict())

@@ -5,14 +5,18 @@ the cracks of the forward-splatted source depth and reads the surfaces the sourc
 second time, a little worse than the sources' own depth (models.md, "Where the one-source gap
 comes from"). The refiner reads the error head's three pixel maps (:mod:`z3d.heads.error`:
 where a source point landed, the head's log confidence, the clamped log gap to the landed
-depth) and the estimate's own log depth less its view mean, optionally also the error head's
-tokens (the conditional mean's clean target-tap tokens, the rendered view's), and predicts a
-per-pixel correction ``δ`` of the log depth: the refined depth is ``d̂ · exp(δ)``.
+depth) and the estimate's own log depth less its view mean, optionally (``fill_inputs``) two
+maps of where the nearest landed point is (:func:`fill_inputs`: its log gap, the log of the
+distance to it), optionally also the error head's tokens (the conditional mean's clean
+target-tap tokens, the rendered view's), and predicts a per-pixel correction ``δ`` of the log
+depth: the refined depth is ``d̂ · exp(δ)``.
 
 Tokens, where read, go through a per-token MLP to ``feature_channels`` maps of the patch's
 pixels; with the pixel maps they pass a stack of 3×3 convolutions (residual, dilations ``dilations``: a
 receptive field of about 15 pixels at the defaults, enough to fill a splat's cracks from the
-landed depth around them). The last layer starts at zero, so an untrained refiner returns the
+landed depth around them); ``coarse_dilations`` adds a branch of the same convolutions at a
+quarter of the resolution (:data:`COARSE_POOL`), upsampled and added, for the pixels far from
+any landed point (the ones no source sees). The last layer starts at zero, so an untrained refiner returns the
 depth unchanged. Trained after the denoiser, on its frozen outputs, by the L1 of the refined log
 depth's error with each view's level free (:func:`refine_loss`, :mod:`z3d.probes.error_task`).
 """
@@ -22,17 +26,30 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 from einops import rearrange
+from scipy import ndimage
 
 from z3d.heads.error import NUM_PIXEL_INPUTS
 from z3d.utils.shapes import check_shapes
 
-__all__ = ["MAX_DELTA", "DepthRefiner", "DepthRefinerConfig", "refine_loss", "view_gap"]
+__all__ = [
+    "COARSE_POOL",
+    "MAX_DELTA",
+    "NUM_FILL_INPUTS",
+    "DepthRefiner",
+    "DepthRefinerConfig",
+    "fill_inputs",
+    "refine_loss",
+    "view_gap",
+]
 
 MAX_DELTA = 2.0  # the largest bound of the correction's log depth: a factor e² either way
+NUM_FILL_INPUTS = 2  # the nearest landed pixel's log gap, the log distance to it
+COARSE_POOL = 4  # the coarse branch's pooling factor
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -58,6 +75,12 @@ class DepthRefinerConfig:
             Where they disagree the sources (the 3DFM's depth of furniture it has not seen, an
             occluder) are not to be followed, and the refiner, which learns to follow them, is
             off for the whole view. It also trains on the views it corrects only.
+        fill_inputs: also read :func:`fill_inputs` (the nearest landed pixel's log gap and
+            the log distance to it), which reach the pixels no source sees however far they
+            are from a landed one.
+        coarse_dilations: a branch of residual 3×3 convolutions (these dilations) on the
+            features average-pooled by :data:`COARSE_POOL`, upsampled and added before the
+            fine ones; empty: none.
     """
 
     token_dim: int
@@ -69,6 +92,8 @@ class DepthRefinerConfig:
     dilations: tuple[int, ...] = (2, 4, 1)
     max_delta: float = MAX_DELTA
     max_view_gap: float | None = None
+    fill_inputs: bool = False
+    coarse_dilations: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         for name in ("token_dim", "patch_size", "hidden_dim", "feature_channels", "conv_channels"):
@@ -79,12 +104,17 @@ class DepthRefinerConfig:
             raise ValueError(
                 f"DepthRefinerConfig.num_token_inputs: expected 0, 1 or 2, got {self.num_token_inputs!r}"
             )
-        dilations = tuple(self.dilations)
-        if not all(isinstance(d, int) and not isinstance(d, bool) and 1 <= d <= 16 for d in dilations):
+        for name in ("dilations", "coarse_dilations"):
+            dilations = tuple(getattr(self, name))
+            if not all(isinstance(d, int) and not isinstance(d, bool) and 1 <= d <= 16 for d in dilations):
+                raise ValueError(
+                    f"DepthRefinerConfig.{name}: expected integers from 1 to 16, got {getattr(self, name)!r}"
+                )
+            object.__setattr__(self, name, dilations)
+        if not isinstance(self.fill_inputs, bool):
             raise ValueError(
-                f"DepthRefinerConfig.dilations: expected integers from 1 to 16, got {self.dilations!r}"
+                f"DepthRefinerConfig.fill_inputs: expected true or false, got {self.fill_inputs!r}"
             )
-        object.__setattr__(self, "dilations", dilations)
         bound, gap = self.max_delta, self.max_view_gap
         if not (_is_number(bound) and 0 < bound <= MAX_DELTA):
             raise ValueError(
@@ -118,10 +148,10 @@ class DepthRefiner(nn.Module):
             self.token_in = nn.Sequential(nn.LayerNorm(width), nn.Linear(width, c.hidden_dim), nn.GELU())
             self.token_out = nn.Linear(c.hidden_dim, c.feature_channels * p * p)
             token_maps = c.feature_channels
-        self.conv_in = nn.Conv2d(token_maps + NUM_PIXEL_INPUTS + 1, c.conv_channels, 3, padding=1)
-        self.convs = nn.ModuleList(
-            nn.Conv2d(c.conv_channels, c.conv_channels, 3, padding=d, dilation=d) for d in c.dilations
-        )
+        fill_maps = NUM_FILL_INPUTS if c.fill_inputs else 0
+        self.conv_in = nn.Conv2d(token_maps + NUM_PIXEL_INPUTS + fill_maps + 1, c.conv_channels, 3, padding=1)
+        self.coarse_convs = _residual_convs(c.conv_channels, c.coarse_dilations)
+        self.convs = _residual_convs(c.conv_channels, c.dilations)
         self.conv_out = nn.Conv2d(c.conv_channels, 1, 3, padding=1)
         nn.init.zeros_(self.conv_out.weight)  # start as the identity: δ = 0
         nn.init.zeros_(self.conv_out.bias)
@@ -159,15 +189,19 @@ class DepthRefiner(nn.Module):
         log_depth = depth.float().clamp_min(1e-6).log().flatten(0, 1)  # [B·S, H, W]
         log_depth = log_depth - log_depth.mean(dim=(-2, -1), keepdim=True)
         maps = [pixels.float().flatten(0, 1), log_depth[:, None]]  # [B·S, 3, H, W], [B·S, 1, H, W]
+        if self.config.fill_inputs:
+            maps.append(fill_inputs(pixels).flatten(0, 1))  # [B·S, 2, H, W]
         if self.token_in is not None:
             hidden = self.token_in(torch.cat([t.float() for t in tokens], dim=-1))  # [B, S, P, D]
             maps.insert(0, rearrange(
                 self.token_out(hidden), "b s (h w) (f p q) -> (b s) f (h p) (w q)", h=h, w=w, p=p, q=p
             ))  # fmt: skip  # [B·S, F, H, W]
-        x = torch.cat(maps, dim=1)  # [B·S, (F +) 4, H, W]
+        x = torch.cat(maps, dim=1)  # [B·S, (F +) 4 (+ 2), H, W]
         x = F.gelu(self.conv_in(x))  # [B·S, W, H, W]
-        for conv in self.convs:
-            x = x + F.gelu(conv(x))
+        if len(self.coarse_convs) > 0:
+            coarse = _run_residual(self.coarse_convs, F.avg_pool2d(x, COARSE_POOL, ceil_mode=True))
+            x = x + F.interpolate(coarse, size=x.shape[-2:], mode="bilinear", align_corners=False)
+        x = _run_residual(self.convs, x)
         delta = self.conv_out(x)  # [B·S, 1, H, W]
         bound = self.config.max_delta
         delta = delta.clamp(-bound, bound).reshape(B, S, h * p, w * p)
@@ -185,6 +219,43 @@ class DepthRefiner(nn.Module):
         if self.config.max_view_gap is None:
             return torch.ones(pixels.shape[:-3], dtype=torch.bool, device=pixels.device)
         return view_gap(pixels) < self.config.max_view_gap
+
+
+def _residual_convs(channels: int, dilations: Sequence[int]) -> nn.ModuleList:
+    """One 3×3 convolution per dilation, width ``channels``, padded to keep the size."""
+    return nn.ModuleList(nn.Conv2d(channels, channels, 3, padding=d, dilation=d) for d in dilations)
+
+
+def _run_residual(convs: nn.ModuleList, x: torch.Tensor) -> torch.Tensor:
+    """``x + gelu(conv(x))`` through each convolution in turn."""
+    for conv in convs:
+        x = x + F.gelu(conv(x))
+    return x
+
+
+def fill_inputs(pixels: torch.Tensor) -> torch.Tensor:
+    """Two maps of the nearest landed pixel: its clamped log gap and ``log1p(distance)``.
+
+    The distance (Euclidean, in pixels, by :func:`scipy.ndimage.distance_transform_edt` on the
+    CPU) is divided by ``log1p(max(H, W))``; a landed pixel reads its own gap and 0. A view with
+    nothing landed reads gap 0 and distance 1 everywhere.
+
+    Shapes:
+        pixels ``[..., 3, H, W]`` (:func:`z3d.heads.error.error_pixel_inputs`) -> ``[..., 2, H, W]``.
+    """
+    H, W = pixels.shape[-2:]
+    flat = pixels.detach().reshape(-1, *pixels.shape[-3:]).float().cpu().numpy()  # [N, 3, H, W]
+    out = np.zeros((flat.shape[0], NUM_FILL_INPUTS, H, W), dtype=np.float32)
+    out[:, 1] = 1.0
+    norm = np.log1p(max(H, W))
+    for n, view in enumerate(flat):
+        landed = view[0] > 0.5
+        if not landed.any():
+            continue
+        distance, (rows, cols) = ndimage.distance_transform_edt(~landed, return_indices=True)
+        out[n, 0] = view[2][rows, cols]
+        out[n, 1] = np.log1p(distance) / norm
+    return torch.from_numpy(out).to(pixels.device).reshape(*pixels.shape[:-3], NUM_FILL_INPUTS, H, W)
 
 
 def view_gap(pixels: torch.Tensor) -> torch.Tensor:

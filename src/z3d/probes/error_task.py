@@ -87,9 +87,11 @@ class ErrorTrainConfig:
         refine_steps / refine_lr: its AdamW steps (batches of ``batch_size`` views) and
             learning rate, decayed by a cosine to 0.
         refine_token_inputs / refine_conv_channels / refine_dilations / refine_max_delta /
-            refine_max_view_gap: the refiner (:class:`z3d.heads.refine.DepthRefinerConfig`; 0
-            token inputs: the pixel maps and the depth alone; ``max_delta`` the bound of its
-            log-depth correction; ``max_view_gap`` the views it corrects, None: all).
+            refine_max_view_gap / refine_fill_inputs / refine_coarse_dilations: the refiner
+            (:class:`z3d.heads.refine.DepthRefinerConfig`; 0 token inputs: the pixel maps and
+            the depth alone; ``max_delta`` the bound of its log-depth correction;
+            ``max_view_gap`` the views it corrects, None: all; ``fill_inputs`` the nearest
+            landed pixel's maps; ``coarse_dilations`` a quarter-resolution branch, empty: none).
     """
 
     protocols: tuple[str, ...] = ("1to1", "2to4")
@@ -115,6 +117,8 @@ class ErrorTrainConfig:
     refine_dilations: tuple[int, ...] = (2, 4, 1)
     refine_max_delta: float = MAX_DELTA
     refine_max_view_gap: float | None = None
+    refine_fill_inputs: bool = False
+    refine_coarse_dilations: tuple[int, ...] = ()
 
 
 def with_error_head(
@@ -462,7 +466,8 @@ def run_error_training(
             token_dim=pipeline.model.config.dit.in_dim, num_token_inputs=config.refine_token_inputs,
             patch_size=pipeline.model.backbone.patch_size, conv_channels=config.refine_conv_channels,
             dilations=config.refine_dilations, max_delta=config.refine_max_delta,
-            max_view_gap=config.refine_max_view_gap,
+            max_view_gap=config.refine_max_view_gap, fill_inputs=config.refine_fill_inputs,
+            coarse_dilations=config.refine_coarse_dilations,
         )  # fmt: skip
     z3d_dir, _ = resolve_pipeline(z3d)
     identity = {
