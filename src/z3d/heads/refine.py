@@ -248,8 +248,7 @@ def fill_inputs(pixels: torch.Tensor) -> torch.Tensor:
     out = np.zeros((flat.shape[0], NUM_FILL_INPUTS, H, W), dtype=np.float32)
     out[:, 1] = 1.0
     norm = np.log1p(max(H, W))
-    for n, view in enumerate(flat):
-        landed = view[0] > 0.5
+    for n, (view, landed) in enumerate(zip(flat, _landed(flat))):
         if not landed.any():
             continue
         distance, (rows, cols) = ndimage.distance_transform_edt(~landed, return_indices=True)
@@ -258,13 +257,22 @@ def fill_inputs(pixels: torch.Tensor) -> torch.Tensor:
     return torch.from_numpy(out).to(pixels.device).reshape(*pixels.shape[:-3], NUM_FILL_INPUTS, H, W)
 
 
+def _landed(pixels: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
+    """Where a source point landed: the pixel maps' mask channel, as a bool array of the same kind.
+
+    Shapes:
+        pixels ``[..., 3, H, W]`` (a tensor or an array) -> ``[..., H, W]``.
+    """
+    return pixels[..., 0, :, :] > 0.5
+
+
 def view_gap(pixels: torch.Tensor) -> torch.Tensor:
     """Each view's mean ``|clamped log(d̂ / landed)|`` over its landed pixels; +inf where none landed.
 
     Shapes:
         pixels ``[..., 3, H, W]`` (:func:`z3d.heads.error.error_pixel_inputs`) -> ``[...]``.
     """
-    landed = (pixels[..., 0, :, :] > 0.5).float()
+    landed = _landed(pixels).float()
     count = landed.sum(dim=(-2, -1))
     total = (pixels[..., 2, :, :].float().abs() * landed).sum(dim=(-2, -1))
     return torch.where(count > 0, total / count.clamp_min(1.0), torch.full_like(total, float("inf")))
