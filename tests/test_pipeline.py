@@ -462,15 +462,19 @@ def test_mirror_average_is_the_mirrored_worlds_estimate_flipped_back_and_average
         Z3DConfig(backbone_arch="vggt_toy", dit=dit_tiny(64, depth=1, num_heads=2), mirror_average="yes")
 
 
-def test_error_head_reports_the_expected_error_of_the_conditional_mean_and_round_trips(tmp_path) -> None:
-    """depth_error = exp(head(error_inputs)) * depth; the depth is the head-less model's; saved and loaded strictly."""
+@pytest.mark.parametrize("fill_inputs", [False, True])
+def test_error_head_reports_the_expected_error_of_the_conditional_mean_and_round_trips(
+    tmp_path, fill_inputs
+) -> None:
+    """depth_error = exp(head(error_inputs)) * depth; the depth is the head-less model's; saved and
+    loaded strictly; with or without the nearest landed pixel's maps."""
     import dataclasses
 
     from z3d.heads.error import ErrorHeadConfig
     from z3d.probes.error_task import with_error_head
 
     plain = tiny_pipeline(5, camera_conditioning="rays_render")
-    head = ErrorHeadConfig(token_dim=64, patch_size=14, hidden_dim=16)
+    head = ErrorHeadConfig(token_dim=64, patch_size=14, hidden_dim=16, fill_inputs=fill_inputs)
     pipe = with_error_head(plain, head, seed=3)
     with torch.no_grad():
         for p in pipe.model.error_head.conv2.parameters():  # off its constant start

@@ -50,7 +50,7 @@ from z3d.geometry.cameras import (
     validate_intrinsics,
 )
 from z3d.geometry.rays import reprojected_depth
-from z3d.heads.error import error_pixel_inputs
+from z3d.heads.pixel_maps import error_pixel_inputs
 from z3d.model import (
     Z3DConfig,
     Z3DModel,
@@ -165,7 +165,7 @@ class ErrorInputs:
     Attributes:
         tokens: the conditional mean's clean target-tap tokens, then (``"rays_render"``) the
             rendered view's, both standardised.
-        pixels: :func:`z3d.heads.error.error_pixel_inputs` of that conditional mean.
+        pixels: :func:`z3d.heads.pixel_maps.error_pixel_inputs` of that conditional mean.
         depth: that conditional mean decoded, unsnapped and unrefined, in the caller's units.
 
     Shapes:

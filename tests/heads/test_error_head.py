@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from z3d.heads.error import ErrorHead, ErrorHeadConfig, error_pixel_inputs, laplace_nll
+from z3d.heads.error import ErrorHead, ErrorHeadConfig, laplace_nll
+from z3d.heads.pixel_maps import error_pixel_inputs
 
 
 def _head(**kw) -> ErrorHead:
@@ -51,19 +52,6 @@ def test_laplace_nll_is_least_at_the_mean_absolute_residual() -> None:
     assert nll[1] < nll[0] and nll[1] < nll[2]
 
 
-def test_error_pixel_inputs_mark_landed_pixels_and_their_gap() -> None:
-    depth = torch.tensor([[2.0, 2.0, 2.0]])
-    landed = torch.tensor([[0.0, 1.0, 20.0]])  # none; half; far beyond the clamp
-    conf = torch.tensor([[1.0, 2.0, 4.0]])
-    maps = error_pixel_inputs(depth[None], conf[None], landed)  # broadcast [1, 1, 3] -> [1, 3, 1, 3]
-    assert maps.shape == (1, 3, 1, 3)
-    torch.testing.assert_close(maps[0, 0, 0], torch.tensor([0.0, 1.0, 1.0]))
-    torch.testing.assert_close(maps[0, 1, 0], conf[0].log())
-    torch.testing.assert_close(
-        maps[0, 2, 0], torch.tensor([0.0, 2.0, 0.1]).log().clamp(-1, 1) * torch.tensor([0, 1, 1])
-    )
-
-
 def test_free_level_nll_scores_only_the_pattern_within_each_view() -> None:
     gen = torch.Generator().manual_seed(2)
     residual = torch.randn(3, 6, 6, generator=gen)
@@ -95,3 +83,29 @@ def test_bilinear_token_maps_have_no_patch_borders() -> None:
     assert changed[4:8, 8:12].all() and changed[:, 4:8].any() and changed[:, 12:16].any()
     with pytest.raises(ValueError, match="token_upsample"):
         ErrorHeadConfig(token_dim=8, token_upsample="nearest")
+
+
+@torch.no_grad()
+def test_error_head_with_fill_inputs_tells_how_far_a_pixel_is_from_the_landed_points() -> None:
+    torch.manual_seed(0)
+    plain, filled = _head(), _head(fill_inputs=True)
+    for head in (plain, filled):
+        for p in head.conv2.parameters():
+            p.normal_(generator=torch.Generator().manual_seed(3))
+    tokens = [torch.zeros(1, 1, 15, 8), torch.zeros(1, 1, 15, 8)]
+    depth = torch.ones(1, 1, 12, 20)
+    near, far = torch.zeros_like(depth), torch.zeros_like(depth)
+    near[..., 6, 1] = far[..., 6, 19] = 1.0  # one landed point, at the left or the right end
+    pixels = [error_pixel_inputs(depth, torch.ones_like(depth), landed) for landed in (near, far)]
+
+    def column_4(head: ErrorHead, index: int) -> torch.Tensor:  # 3 pixels from the left point
+        return head(tokens, pixels[index], grid=(3, 5))[..., 4]
+
+    # two 3x3 convolutions see 2 pixels around: there the plain head cannot tell a point 3
+    # pixels away from one 15 away, the filled one reads the distance
+    torch.testing.assert_close(column_4(plain, 0), column_4(plain, 1))
+    assert float((column_4(filled, 0) - column_4(filled, 1)).abs().max()) > 1e-4
+    assert set(filled.state_dict()) == set(plain.state_dict())  # one wider first convolution
+    assert filled.conv1.in_channels == plain.conv1.in_channels + 2
+    with pytest.raises(ValueError, match="fill_inputs"):
+        ErrorHeadConfig(token_dim=8, fill_inputs=1)

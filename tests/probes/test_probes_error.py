@@ -53,6 +53,32 @@ def test_examples_are_the_conditional_means_log_residual_against_the_gt(render_z
     valid = ex["valid"]
     torch.testing.assert_close(ex["residual"][valid], (ex["depth"][valid].log() - gt[valid].log()))
     assert bool((ex["residual"][~valid] == 0).all()) and 0.5 < float(valid.float().mean()) <= 1
+    # each sample's own noise, as z3d eval draws it: the last sample's depth is its seed's
+    from z3d.eval.runner import sample_id, sample_seed
+    from z3d.model import source_depth_scale
+
+    last, saved = samples[-1], render_z3d.model.config
+    scale = float(source_depth_scale(last.sources.depth[None], last.sources.valid[None])[0])
+    render_z3d.model.config = replace(saved, mirror_average=False)
+    try:
+        depth = {
+            seed: render_z3d(
+                last.sources.images,
+                targets_cam_from_world=last.targets.cam_from_world,
+                targets_K=last.targets.K,
+                source_cam_from_world=last.sources.cam_from_world,
+                metric_scale=scale,
+                num_steps=1,
+                seed=seed,
+                fov_tolerance=None,
+            ).depth  # fmt: skip
+            for seed in (sample_seed(0, sample_id(last.meta)), sample_seed(0, "high"))
+        }
+    finally:
+        render_z3d.model.config = saved
+    own, shared = depth.values()
+    torch.testing.assert_close(ex["depth"][-4:], own)
+    assert not torch.allclose(ex["depth"][-4:], shared)  # not one seed per bucket
 
 
 def test_training_lowers_the_nll_and_ranks_the_error(render_z3d, eval_world) -> None:
@@ -150,3 +176,16 @@ def test_refiner_fitting_lowers_its_loss_and_the_run_carries_both_heads(
     plain = ErrorTrainConfig(protocols=("1to1",), split="test", max_per_scene=1, steps=4, batch_size=2)
     again = run_error_training(model_dir, eval_world, tmp_path / "run2", config=plain, log=lambda _: None)
     assert Z3DPipeline.from_pretrained(again).model.refiner is None
+    # keep_refiner: the refiner kept as it was, a new error head (here with the fill maps) for its depth
+    keep = replace(plain, keep_refiner=True, fill_inputs=True)
+    kept_dir = run_error_training(model_dir, eval_world, tmp_path / "run3", config=keep, log=lambda _: None)
+    kept = Z3DPipeline.from_pretrained(kept_dir).model
+    for name, tensor in loaded.model.refiner.state_dict().items():
+        torch.testing.assert_close(kept.refiner.state_dict()[name], tensor, atol=0, rtol=0)
+    assert kept.refiner.config == loaded.model.refiner.config and kept.error_head.config.fill_inputs
+    record = json.loads((kept_dir / "config.json").read_text())["metadata"]["error_head_training"]
+    assert "refiner_history" in record["refiner_training"] and "refiner_history" not in record
+    for bad, model in ((replace(keep, refine=True), model_dir), (keep, again)):  # refitting it; none to keep
+        with pytest.raises(ValueError, match="keep_refiner"):
+            run_error_training(model, eval_world, tmp_path / "bad2", config=bad, log=lambda _: None)
+    assert not (tmp_path / "bad2").exists()

@@ -4,7 +4,8 @@ The denoiser's conditional mean is one depth map; how far it is off varies over 
 object the sources never saw, a wall they saw head-on). The error head reads what the model
 had and made for a target, its clean target-tap tokens (the conditional mean's), the rendered
 view's tokens it was conditioned on, and three pixel maps (where a source point landed, the
-frozen DPT head's confidence, how far the estimate is from the landed depth), and predicts
+frozen DPT head's confidence, how far the estimate is from the landed depth:
+:mod:`z3d.heads.pixel_maps`; optionally two more, of the nearest landed pixel), and predicts
 ``log b`` per pixel, the scale of a Laplace law of the residual ``r = log d̂ − log d``: trained
 by its negative log-likelihood ``|r| / b + log b`` (:func:`laplace_nll`), whose minimiser is
 ``b = E|r|``, so ``b · d̂`` is the expected absolute error in depth units.
@@ -28,12 +29,11 @@ import torch.nn as nn
 import torch.nn.functional as F
 from einops import rearrange
 
+from z3d.heads.pixel_maps import NUM_FILL_INPUTS, NUM_PIXEL_INPUTS, fill_inputs
 from z3d.utils.shapes import check_shapes
 
-__all__ = ["NUM_PIXEL_INPUTS", "ErrorHead", "ErrorHeadConfig", "error_pixel_inputs", "laplace_nll"]
+__all__ = ["ErrorHead", "ErrorHeadConfig", "laplace_nll"]
 
-# landed mask, log confidence, clamped log(d̂ / landed depth) where landed (0 elsewhere)
-NUM_PIXEL_INPUTS = 3
 LOG_SCALE_RANGE = (-7.0, 3.0)  # b from 1e-3 to 20 in log-depth units
 
 
@@ -55,6 +55,10 @@ class ErrorHeadConfig:
             ``"bilinear"``, ``feature_channels`` values per token interpolated bilinearly
             between patch centres (no patch borders).
         conv_channels: width of the pixel convolutions.
+        fill_inputs: also read :func:`z3d.heads.pixel_maps.fill_inputs` (the nearest landed
+            pixel's log gap and the log distance to it): how far a pixel is from anything a
+            source saw, which a 3×3 convolution of the landed mask cannot tell beyond a few
+            pixels.
     """
 
     token_dim: int
@@ -65,8 +69,11 @@ class ErrorHeadConfig:
     feature_channels: int = 4
     token_upsample: Literal["patch", "bilinear"] = "patch"
     conv_channels: int = 16
+    fill_inputs: bool = False
 
     def __post_init__(self) -> None:
+        if not isinstance(self.fill_inputs, bool):
+            raise ValueError(f"ErrorHeadConfig.fill_inputs: expected true or false, got {self.fill_inputs!r}")
         if self.token_upsample not in ("patch", "bilinear"):
             raise ValueError(
                 f"ErrorHeadConfig.token_upsample: expected 'patch' or 'bilinear', got {self.token_upsample!r}"
@@ -106,7 +113,10 @@ class ErrorHead(nn.Module):
         )
         per_token = c.feature_channels * p * p if c.token_upsample == "patch" else c.feature_channels
         self.token_out = nn.Linear(c.hidden_dim, per_token)
-        self.conv1 = nn.Conv2d(c.feature_channels + NUM_PIXEL_INPUTS, c.conv_channels, 3, padding=1)
+        fill_maps = NUM_FILL_INPUTS if c.fill_inputs else 0
+        self.conv1 = nn.Conv2d(
+            c.feature_channels + NUM_PIXEL_INPUTS + fill_maps, c.conv_channels, 3, padding=1
+        )
         self.conv2 = nn.Conv2d(c.conv_channels, 1, 3, padding=1)
         # Start at a constant b = e^-2 ≈ 0.14 (about the toy model's mean |r|): zero last layer.
         nn.init.zeros_(self.conv2.weight)
@@ -119,7 +129,7 @@ class ErrorHead(nn.Module):
 
         Shapes:
             tokens ``num_token_inputs x [B, S, P, C]`` (P = h·w), pixels ``[B, S, 3, H, W]``
-            (H = h·patch, W = w·patch; :func:`error_pixel_inputs`) -> ``[B, S, H, W]``.
+            (H = h·patch, W = w·patch; :func:`z3d.heads.pixel_maps.error_pixel_inputs`) -> ``[B, S, H, W]``.
         """
         if len(tokens) != self.config.num_token_inputs:
             raise ValueError(
@@ -145,29 +155,12 @@ class ErrorHead(nn.Module):
         else:
             coarse = rearrange(feats, "b s (h w) f -> (b s) f h w", h=h, w=w)  # [B·S, F, h, w]
             maps = F.interpolate(coarse, size=(h * p, w * p), mode="bilinear", align_corners=False)
-        x = torch.cat([maps, pixels.float().flatten(0, 1)], dim=1)  # [B·S, F + 3, H, W]
+        parts = [maps, pixels.float().flatten(0, 1)]  # [B·S, F, H, W], [B·S, 3, H, W]
+        if self.config.fill_inputs:
+            parts.append(fill_inputs(pixels).flatten(0, 1))  # [B·S, 2, H, W]
+        x = torch.cat(parts, dim=1)  # [B·S, F + 3 (+ 2), H, W]
         log_b = self.conv2(F.gelu(self.conv1(x)))  # [B·S, 1, H, W]
         return log_b.clamp(*LOG_SCALE_RANGE).reshape(B, S, h * p, w * p)
-
-
-def error_pixel_inputs(depth: torch.Tensor, conf: torch.Tensor, landed_depth: torch.Tensor) -> torch.Tensor:
-    """The head's pixel maps: landed mask, log confidence, clamped log(depth / landed depth).
-
-    Args:
-        depth: the point estimate (any units, > 0).
-        conf: the DPT head's confidence of it (> 0).
-        landed_depth: the sources' depth z-buffered into the target, 0 where none landed (the
-            units of ``depth``).
-
-    Shapes:
-        depth, conf, landed_depth ``[..., H, W]`` (broadcast) -> ``[..., 3, H, W]``.
-    """
-    depth, conf, landed_depth = torch.broadcast_tensors(depth, conf, landed_depth)
-    landed = landed_depth > 0
-    gap = (depth.clamp_min(1e-6) / landed_depth.clamp_min(1e-6)).log().clamp(-1.0, 1.0)
-    return torch.stack(
-        [landed.float(), conf.clamp_min(1e-6).log(), torch.where(landed, gap, torch.zeros_like(gap))], dim=-3
-    )
 
 
 def laplace_nll(

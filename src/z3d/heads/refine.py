@@ -3,7 +3,7 @@
 The frozen DPT head decodes the denoiser's clean tokens into a depth map that is smooth across
 the cracks of the forward-splatted source depth and reads the surfaces the sources do see a
 second time, a little worse than the sources' own depth (models.md, "Where the one-source gap
-comes from"). The refiner reads the error head's three pixel maps (:mod:`z3d.heads.error`:
+comes from"). The refiner reads the error head's three pixel maps (:mod:`z3d.heads.pixel_maps`:
 where a source point landed, the head's log confidence, the clamped log gap to the landed
 depth) and the estimate's own log depth less its view mean, optionally (``fill_inputs``) two
 maps of where the nearest landed point is (:func:`fill_inputs`: its log gap, the log of the
@@ -26,29 +26,23 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 from einops import rearrange
-from scipy import ndimage
 
-from z3d.heads.error import NUM_PIXEL_INPUTS
+from z3d.heads.pixel_maps import NUM_FILL_INPUTS, NUM_PIXEL_INPUTS, fill_inputs, view_gap
 from z3d.utils.shapes import check_shapes
 
 __all__ = [
     "COARSE_POOL",
     "MAX_DELTA",
-    "NUM_FILL_INPUTS",
     "DepthRefiner",
     "DepthRefinerConfig",
-    "fill_inputs",
     "refine_loss",
-    "view_gap",
 ]
 
 MAX_DELTA = 2.0  # the largest bound of the correction's log depth: a factor e² either way
-NUM_FILL_INPUTS = 2  # the nearest landed pixel's log gap, the log distance to it
 COARSE_POOL = 4  # the coarse branch's pooling factor
 
 
@@ -171,7 +165,7 @@ class DepthRefiner(nn.Module):
 
         Shapes:
             tokens ``num_token_inputs x [B, S, P, C]`` (P = h·w), pixels ``[B, S, 3, H, W]``
-            (:func:`z3d.heads.error.error_pixel_inputs`), depth ``[B, S, H, W]`` (> 0; H =
+            (:func:`z3d.heads.pixel_maps.error_pixel_inputs`), depth ``[B, S, H, W]`` (> 0; H =
             h·patch, W = w·patch) -> ``[B, S, H, W]``.
         """
         if len(tokens) != self.config.num_token_inputs:
@@ -231,51 +225,6 @@ def _run_residual(convs: nn.ModuleList, x: torch.Tensor) -> torch.Tensor:
     for conv in convs:
         x = x + F.gelu(conv(x))
     return x
-
-
-def fill_inputs(pixels: torch.Tensor) -> torch.Tensor:
-    """Two maps of the nearest landed pixel: its clamped log gap and ``log1p(distance)``.
-
-    The distance (Euclidean, in pixels, by :func:`scipy.ndimage.distance_transform_edt` on the
-    CPU) is divided by ``log1p(max(H, W))``; a landed pixel reads its own gap and 0. A view with
-    nothing landed reads gap 0 and distance 1 everywhere.
-
-    Shapes:
-        pixels ``[..., 3, H, W]`` (:func:`z3d.heads.error.error_pixel_inputs`) -> ``[..., 2, H, W]``.
-    """
-    H, W = pixels.shape[-2:]
-    flat = pixels.detach().reshape(-1, *pixels.shape[-3:]).float().cpu().numpy()  # [N, 3, H, W]
-    out = np.zeros((flat.shape[0], NUM_FILL_INPUTS, H, W), dtype=np.float32)
-    out[:, 1] = 1.0
-    norm = np.log1p(max(H, W))
-    for n, (view, landed) in enumerate(zip(flat, _landed(flat))):
-        if not landed.any():
-            continue
-        distance, (rows, cols) = ndimage.distance_transform_edt(~landed, return_indices=True)
-        out[n, 0] = view[2][rows, cols]
-        out[n, 1] = np.log1p(distance) / norm
-    return torch.from_numpy(out).to(pixels.device).reshape(*pixels.shape[:-3], NUM_FILL_INPUTS, H, W)
-
-
-def _landed(pixels: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
-    """Where a source point landed: the pixel maps' mask channel, as a bool array of the same kind.
-
-    Shapes:
-        pixels ``[..., 3, H, W]`` (a tensor or an array) -> ``[..., H, W]``.
-    """
-    return pixels[..., 0, :, :] > 0.5
-
-
-def view_gap(pixels: torch.Tensor) -> torch.Tensor:
-    """Each view's mean ``|clamped log(d̂ / landed)|`` over its landed pixels; +inf where none landed.
-
-    Shapes:
-        pixels ``[..., 3, H, W]`` (:func:`z3d.heads.error.error_pixel_inputs`) -> ``[...]``.
-    """
-    landed = _landed(pixels).float()
-    count = landed.sum(dim=(-2, -1))
-    total = (pixels[..., 2, :, :].float().abs() * landed).sum(dim=(-2, -1))
-    return torch.where(count > 0, total / count.clamp_min(1.0), torch.full_like(total, float("inf")))
 
 
 def refine_loss(delta: torch.Tensor, residual: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:

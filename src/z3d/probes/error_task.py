@@ -39,7 +39,7 @@ import torch.nn as nn
 from z3d.eval.metrics.depth import evaluate_depth
 from z3d.eval.metrics.names import ABS_REL
 from z3d.eval.metrics.uncertainty import error_rank_correlation
-from z3d.eval.runner import EvalConfig, iter_samples, sample_seed
+from z3d.eval.runner import EvalConfig, iter_samples, sample_id, sample_seed
 from z3d.heads.error import ErrorHead, ErrorHeadConfig, laplace_nll
 from z3d.heads.refine import MAX_DELTA, DepthRefiner, DepthRefinerConfig, refine_loss
 from z3d.model import Z3DModel, source_depth_scale
@@ -79,11 +79,16 @@ class ErrorTrainConfig:
         level_weight: the loss is the NLL with each view's level free (``laplace_nll(...,
             free_level=True)``: the pattern of ``b`` within a view) plus this weight times the
             plain NLL (its level, so that ``b · d̂`` stays an expected error).
-        hidden_dim / token_kernel / feature_channels / conv_channels / num_token_inputs: the head
-            (:class:`z3d.heads.error.ErrorHeadConfig`).
+        hidden_dim / token_kernel / feature_channels / conv_channels / num_token_inputs /
+            fill_inputs: the head (:class:`z3d.heads.error.ErrorHeadConfig`; ``fill_inputs`` the
+            nearest landed pixel's maps).
         refine: fit a depth refiner (:class:`z3d.heads.refine.DepthRefiner`) first, on the same
             examples, and the error head on the refined depth's residual; the model written
-            carries both. Off: the error head alone, on the conditional mean as decoded.
+            carries both. Off: the error head alone, on the conditional mean as decoded (or,
+            with ``keep_refiner``, as the given model's refiner corrects it).
+        keep_refiner: keep the given model's trained refiner (it must have one; not with
+            ``refine``) and fit the error head alone on the depth it refines: a new error head
+            for a shipped refiner, its weights (and so the depth) unchanged.
         refine_steps / refine_lr: its AdamW steps (batches of ``batch_size`` views) and
             learning rate, decayed by a cosine to 0.
         refine_token_inputs / refine_conv_channels / refine_dilations / refine_max_delta /
@@ -109,7 +114,9 @@ class ErrorTrainConfig:
     feature_channels: int = 4
     conv_channels: int = 16
     num_token_inputs: int = 2
+    fill_inputs: bool = False
     refine: bool = False
+    keep_refiner: bool = False
     refine_steps: int = 1500
     refine_lr: float = 1e-3
     refine_token_inputs: int = 0
@@ -180,8 +187,9 @@ def collect_error_examples(
 def _collect(pipeline, root, *, protocol, split, max_per_scene, seed, progress):
     parts: dict[str, list[torch.Tensor]] = {k: [] for k in EXAMPLE_KEYS}
     plan = EvalConfig(protocol=protocol, split=split, max_per_scene=max_per_scene)
-    for count, (sid, sample) in enumerate(iter_samples(root, plan), start=1):
+    for count, (_, sample) in enumerate(iter_samples(root, plan), start=1):
         src, tgt = sample.sources, sample.targets
+        sid = sample_id(sample.meta)  # each sample's own noise, as z3d eval draws it
         scale = float(source_depth_scale(src.depth[None], src.valid[None])[0])
         pred = pipeline(
             src.images, targets_cam_from_world=tgt.cam_from_world, targets_K=tgt.K,
@@ -422,13 +430,15 @@ def _examples(path: Path, make: Callable[[], dict[str, torch.Tensor]]) -> dict[s
 
 
 EXAMPLE_FIELDS = ("protocols", "split", "max_per_scene", "val_max_per_scene", "seed")
+# 2: each sample draws its own noise seed, as z3d eval does (1, before 2026-12-25: one per bucket)
+EXAMPLES_VERSION = 2
 
 
 def _examples_identity(identity: dict[str, Any]) -> dict[str, Any]:
     """The part of a run's identity its cached examples depend on."""
     config = identity.get("config") or {}
     return {
-        **{k: identity.get(k) for k in ("z3d_weights_md5", "data", "val_data")},
+        **{k: identity.get(k) for k in ("examples_version", "z3d_weights_md5", "data", "val_data")},
         **{k: config.get(k) for k in EXAMPLE_FIELDS},
     }
 
@@ -460,19 +470,30 @@ def run_error_training(
         raise ValueError(
             f"{z3d}: a {pipeline.model.config.dit.camera_conditioning!r} model has no rendered view"
         )
-    refiner_config = None  # made before collecting, so that a bad setting fails at once
+    if config.keep_refiner and (config.refine or pipeline.model.refiner is None):
+        raise ValueError(
+            f"{z3d}: keep_refiner needs a model with a refiner and refine=false"
+            + (" (this model has none)" if pipeline.model.refiner is None else "")
+        )
+    refiner_config = None  # the heads' settings made before collecting: a bad one fails at once
+    dim, patch = pipeline.model.config.dit.in_dim, pipeline.model.backbone.patch_size
     if config.refine:
         refiner_config = DepthRefinerConfig(
-            token_dim=pipeline.model.config.dit.in_dim, num_token_inputs=config.refine_token_inputs,
-            patch_size=pipeline.model.backbone.patch_size, conv_channels=config.refine_conv_channels,
-            dilations=config.refine_dilations, max_delta=config.refine_max_delta,
-            max_view_gap=config.refine_max_view_gap, fill_inputs=config.refine_fill_inputs,
-            coarse_dilations=config.refine_coarse_dilations,
+            token_dim=dim, num_token_inputs=config.refine_token_inputs, patch_size=patch,
+            conv_channels=config.refine_conv_channels, dilations=config.refine_dilations,
+            max_delta=config.refine_max_delta, max_view_gap=config.refine_max_view_gap,
+            fill_inputs=config.refine_fill_inputs, coarse_dilations=config.refine_coarse_dilations,
         )  # fmt: skip
+    head_config = ErrorHeadConfig(
+        token_dim=dim, num_token_inputs=config.num_token_inputs, patch_size=patch, hidden_dim=config.hidden_dim,
+        token_kernel=config.token_kernel, feature_channels=config.feature_channels,
+        conv_channels=config.conv_channels, fill_inputs=config.fill_inputs,
+    )  # fmt: skip
     z3d_dir, _ = resolve_pipeline(z3d)
     identity = {
-        "z3d": str(z3d), "z3d_weights_md5": _weights_digest(Path(z3d_dir)), "data": str(data),
-        "val_data": None if val_data is None else str(val_data), "config": config_to_dict(config),
+        "z3d": str(z3d), "z3d_weights_md5": _weights_digest(Path(z3d_dir)), "examples_version": EXAMPLES_VERSION,
+        "data": str(data), "val_data": None if val_data is None else str(val_data),
+        "config": config_to_dict(config),
     }  # fmt: skip
     run_file = out / RUN_CONFIG_NAME
     previous = read_json_object(run_file) if run_file.is_file() else None
@@ -514,13 +535,7 @@ def run_error_training(
             out / "examples" / "val_1to1.safetensors",
             collect(val_data, "test", "1to1", config.val_max_per_scene),
         )
-    patch = pipeline.model.backbone.patch_size
-    head_config = ErrorHeadConfig(
-        token_dim=pipeline.model.config.dit.in_dim, num_token_inputs=config.num_token_inputs, patch_size=patch,
-        hidden_dim=config.hidden_dim, token_kernel=config.token_kernel, feature_channels=config.feature_channels,
-        conv_channels=config.conv_channels,
-    )  # fmt: skip
-    refiner, refine_history = None, []
+    refiner, refine_history = (pipeline.model.refiner if config.keep_refiner else None), []
     if refiner_config is not None:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(config.seed)
@@ -531,7 +546,7 @@ def run_error_training(
         refine_history = train_refiner(
             refiner, examples, config=config, val_examples=val, log=lambda row: log(json.dumps(row))
         )
-        # the error head describes the refined depth
+    if refiner is not None:  # the error head describes the refined depth
         examples = refined_examples(examples, predict_refinement(refiner, examples))
         if val is not None:
             val = refined_examples(val, predict_refinement(refiner, val))
@@ -547,11 +562,16 @@ def run_error_training(
     with open(out / "history.jsonl", "w") as f:
         f.writelines(json.dumps({"part": "refiner", **row}) + "\n" for row in refine_history)
         f.writelines(json.dumps(row) + "\n" for row in history)
+    kept = {}
+    if config.keep_refiner:  # how the kept refiner was fitted, from the given model's record
+        before = dict(pipeline.metadata.get("error_head_training") or {})
+        kept = {"refiner_training": {k: v for k, v in before.items() if k != "history"}}
     result.metadata["error_head_training"] = {
         **identity,
         "views": int(examples["tokens"].shape[0]),
         "history": history,
-        **({"refiner_history": refine_history} if refiner is not None else {}),
+        **({"refiner_history": refine_history} if refine_history else {}),
+        **kept,
     }
     return result.save_pretrained(out / "model")
 
