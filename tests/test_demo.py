@@ -76,3 +76,17 @@ def test_cli_eval_records_the_solver(eval_bundle, eval_world, tmp_path):
     assert len(rows) == 4 and {r["solver"] for r in rows} == {"heun"}
     result = runner.invoke(app, [*args, "--out", str(tmp_path / "bad"), "--solver", "rk4"])
     assert result.exit_code != 0 and "rk4" in result.output
+
+
+def test_cli_eval_irls_floor_is_part_of_the_run(eval_bundle, eval_world, tmp_path):
+    runner = CliRunner()
+    args = ["eval", "--checkpoint", str(eval_bundle), "--data", str(eval_world), "--protocol", "1to1",
+            "--max-per-bucket", "1", "--methods", "Reprojection", "--out", str(tmp_path / "f")]  # fmt: skip
+    result = runner.invoke(app, [*args, "--irls-floor", "1e-3"])
+    assert result.exit_code == 0, result.output
+    run = json.loads((tmp_path / "f" / "run.json").read_text())
+    assert run["alignment"]["eps_rel"] == 1e-3 and run["pointcloud"]["alignment"]["eps_rel"] == 1e-3
+    again = runner.invoke(app, args)  # the default floor: another run in that --out
+    assert again.exit_code != 0 and "--overwrite" in again.output
+    bad = runner.invoke(app, [*args, "--irls-floor", "0", "--overwrite"])
+    assert bad.exit_code != 0 and "--irls-floor" in bad.output

@@ -96,6 +96,12 @@ def run(
         "aligned", "--pc-protocol", help="aligned | spann3r (median scale + ICP)"
     ),
     units: str = typer.Option("m", "--units", help="m | mm: the dataset's units (spann3r's ICP threshold)"),
+    irls_floor: float = typer.Option(
+        1e-6,
+        "--irls-floor",
+        help="the IRLS alignment's residual floor, times the GT's median depth (DECISIONS 13: 1e-6; 1e-3 "
+        "keeps a sample's AbsRel stable under float rounding of the depth, docs/evaluation.md)",
+    ),
     threads: int | None = typer.Option(None, "--threads", min=1, help="torch CPU threads"),
     overwrite: bool = typer.Option(
         False, "--overwrite", help="start over in an --out that holds another run (else a rerun resumes it)"
@@ -114,6 +120,7 @@ def run(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn, TimeRemainingColumn
 
     from z3d.eval.loading import build_methods, checkpoint_identity, method_sources
+    from z3d.eval.metrics.alignment import AlignmentConfig
     from z3d.eval.metrics.pointcloud import PointCloudConfig, spann3r_config
     from z3d.eval.runner import DEFAULT_QUERY_POINTS, EvalConfig, claim_run_dir, evaluate, run_identity
     from z3d.eval.tables import format_markdown, summarize
@@ -124,10 +131,16 @@ def run(
         if pc_protocol not in ("aligned", "spann3r"):
             raise ValueError(f"--pc-protocol: expected aligned or spann3r, got {pc_protocol!r}")
         pc = spann3r_config(units) if pc_protocol == "spann3r" else PointCloudConfig(protocol=pc_protocol)  # type: ignore[arg-type]
-        pc = replace(pc, max_query_points=DEFAULT_QUERY_POINTS)
+        if not irls_floor > 0:
+            raise ValueError(f"--irls-floor: expected a number > 0, got {irls_floor!r}")
+        alignment = AlignmentConfig(eps_rel=irls_floor)
+        pc = replace(
+            pc, max_query_points=DEFAULT_QUERY_POINTS, alignment=replace(pc.alignment, eps_rel=irls_floor)
+        )
         config = EvalConfig(
             protocol=protocol, split=split, buckets=_split_list(buckets, "--buckets"), gt=gt,  # type: ignore[arg-type]
-            max_per_scene=max_per_scene, max_per_bucket=max_per_bucket, seed=seed, save_predictions=save_predictions, pointcloud=pc,
+            max_per_scene=max_per_scene, max_per_bucket=max_per_bucket, seed=seed, save_predictions=save_predictions,
+            pointcloud=pc, alignment=alignment,
         )  # fmt: skip
         sources = method_sources(checkpoint, protocol=protocol, dd=dd, lvsm=lvsm)
         names = _available_methods(sources, methods)

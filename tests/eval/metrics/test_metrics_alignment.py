@@ -190,3 +190,18 @@ def test_config_and_determinism():
     b = align_depth(pred, gt, mode="irls", num_iters=10)
     assert torch.equal(a.depth, b.depth) and torch.equal(a.scale, b.scale)
     assert all(math.isfinite(v) for v in a.scale.tolist())
+
+
+def test_a_wider_irls_floor_keeps_the_fit_stable_under_float_rounding_of_the_prediction() -> None:
+    """With ε = 1e-6·median the weights 1/|r| of nearly fitted pixels explode and a 1e-7 change of
+    the prediction moves the fit ten times as much; with 1e-3 it moves it far less (docs/evaluation.md)."""
+    gen = torch.Generator().manual_seed(0)
+    x = 1 + 4 * torch.rand(5000, generator=gen, dtype=torch.float64)
+    y = 1.3 * x + 0.2 + 0.05 * torch.randn(5000, generator=gen, dtype=torch.float64) ** 3  # heavy tails
+    moved = x * (1 + 1e-7 * torch.randn(5000, generator=gen, dtype=torch.float64))
+    change = {
+        eps: abs(irls_scale_shift(x, y, eps_rel=eps)[0] - irls_scale_shift(moved, y, eps_rel=eps)[0])
+        for eps in (1e-6, 1e-3)
+    }
+    assert change[1e-3] < 1e-8 and change[1e-6] > 10 * change[1e-3]
+    assert abs(irls_scale_shift(x, y, eps_rel=1e-3)[0] - 1.3) < 1e-3  # still the robust fit
