@@ -88,5 +88,6 @@ def test_cli_eval_irls_floor_is_part_of_the_run(eval_bundle, eval_world, tmp_pat
     assert run["alignment"]["eps_rel"] == 1e-3 and run["pointcloud"]["alignment"]["eps_rel"] == 1e-3
     again = runner.invoke(app, args)  # the default floor: another run in that --out
     assert again.exit_code != 0 and "--overwrite" in again.output
-    bad = runner.invoke(app, [*args, "--irls-floor", "0", "--overwrite"])
-    assert bad.exit_code != 0 and "--irls-floor" in bad.output
+    for floor in ("0", "inf"):
+        bad = runner.invoke(app, [*args, "--irls-floor", floor, "--overwrite"])
+        assert bad.exit_code != 0 and "--irls-floor" in bad.output

@@ -131,8 +131,8 @@ def run(
         if pc_protocol not in ("aligned", "spann3r"):
             raise ValueError(f"--pc-protocol: expected aligned or spann3r, got {pc_protocol!r}")
         pc = spann3r_config(units) if pc_protocol == "spann3r" else PointCloudConfig(protocol=pc_protocol)  # type: ignore[arg-type]
-        if not irls_floor > 0:
-            raise ValueError(f"--irls-floor: expected a number > 0, got {irls_floor!r}")
+        if not 0 < irls_floor < float("inf"):
+            raise ValueError(f"--irls-floor: expected a finite number > 0, got {irls_floor!r}")
         alignment = AlignmentConfig(eps_rel=irls_floor)
         pc = replace(
             pc, max_query_points=DEFAULT_QUERY_POINTS, alignment=replace(pc.alignment, eps_rel=irls_floor)
