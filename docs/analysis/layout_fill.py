@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from itertools import islice
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +34,8 @@ from z3d.eval.compare import paired_comparison
 from z3d.eval.loading import build_methods, method_sources
 from z3d.eval.metrics.alignment import align_with_config
 from z3d.eval.runner import EvalConfig, iter_samples, sample_id, sample_seed, target_pixels_seen
-from z3d.geometry.projection import pixel_grid, unproject_depth
+from z3d.geometry.cameras import invert_rigid
+from z3d.geometry.projection import camera_rays, unproject_depth
 from z3d.model import source_depth_scale
 
 Plane = tuple[int, float, int]  # (world axis, value, side): inside where side * (p[axis] - value) > 0
@@ -65,18 +67,18 @@ def fit_box(points: np.ndarray) -> list[Plane]:
     return planes
 
 
-def render_box(planes: list[Plane], K: np.ndarray, cam_from_world: np.ndarray, H: int, W: int):
+def render_box(planes: list[Plane], K, cam_from_world, H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
     """z-depth of the box's inside at each pixel (inf where no plane closes the ray) and the plane index.
 
-    Shapes: K [3, 3], cam_from_world [4, 4] -> depth [H, W] float64, plane [H, W] int (-1: none).
+    Shapes: K [3, 3], cam_from_world [4, 4] (arrays or tensors, float64) -> depth [H, W] float64,
+    plane [H, W] int (-1: none).
     """
-    uv = pixel_grid(H, W, dtype=torch.float64).numpy().reshape(-1, 2)
-    ray_cam = np.concatenate([uv, np.ones((len(uv), 1))], 1) @ np.linalg.inv(K).T  # [HW, 3], z = 1
-    R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
-    origin = -R.T @ t
-    ray_world = ray_cam @ R  # [HW, 3] = (R^T ray)^T
-    depth = np.full(len(uv), np.inf)
-    plane = np.full(len(uv), -1)
+    origins, rays = camera_rays(
+        torch.as_tensor(K), invert_rigid(torch.as_tensor(cam_from_world)), H, W
+    )  # [H, W, 3] each, world frame; a ray's camera-frame z is 1
+    origin, ray_world = origins[0, 0].numpy(), rays.reshape(-1, 3).numpy()  # [3], [HW, 3]
+    depth = np.full(len(ray_world), np.inf)
+    plane = np.full(len(ray_world), -1)
     for index, (axis, value, side) in enumerate(planes):
         if side * (origin[axis] - value) <= 0:  # the camera is outside this plane
             continue
@@ -111,10 +113,12 @@ def main() -> None:
     def add(name: str, value: float) -> None:
         rows.setdefault(name, []).append(value)
 
-    for i, (_, sample) in enumerate(iter_samples(args.data, config)):
-        if i >= args.samples:
-            break
+    for _, sample in islice(iter_samples(args.data, config), args.samples):
         src, tgt = sample.sources, sample.targets
+        gt, valid = tgt.depth[0], tgt.valid[0]
+        unseen = valid & ~target_pixels_seen(sample)[0]
+        if int(unseen.sum()) < 50:
+            continue
         scale = float(source_depth_scale(src.depth[None], src.valid[None])[0])
         seed = sample_seed(0, sample_id(sample.meta))
         z = z3d.predict(sample, scale=scale, seed=seed).depth[0]
@@ -127,25 +131,16 @@ def main() -> None:
             tgt.cam_from_world.double(),
         ).is_observed[0]
         fit_depth = src.depth.double() if args.gt_layout else source_depth
-        points = []
-        for v in range(fit_depth.shape[0]):
-            world = unproject_depth(
-                fit_depth[v],
-                src.K[v].double(),
-                world_from_cam=torch.linalg.inv(src.cam_from_world[v].double()),
-            )
-            world = world.reshape(-1, 3).numpy()
-            points.append(world[np.isfinite(world).all(1) & (fit_depth[v].reshape(-1).numpy() > 0)])
-        planes = fit_box(np.concatenate(points))
-        gt, valid = tgt.depth[0], tgt.valid[0]
+        # the exact inverse of the stored float32 pose (the tables' numbers; invert_rigid's R^T
+        # differs by ~1e-7, which the IRLS alignment's default floor turns into ~1e-4 of AbsRel)
+        world = unproject_depth(
+            fit_depth, src.K.double(), world_from_cam=torch.linalg.inv(src.cam_from_world.double())
+        ).reshape(-1, 3)  # [S_src·H·W, 3]
+        keep = torch.isfinite(world).all(-1) & (fit_depth.reshape(-1) > 0)
+        planes = fit_box(world[keep].numpy())
         H, W = gt.shape
-        box, plane = render_box(
-            planes, tgt.K[0].double().numpy(), tgt.cam_from_world[0].double().numpy(), H, W
-        )
+        box, plane = render_box(planes, tgt.K[0].double(), tgt.cam_from_world[0].double(), H, W)
         box, plane = torch.from_numpy(box).float(), torch.from_numpy(plane)
-        unseen = valid & ~target_pixels_seen(sample)[0]
-        if int(unseen.sum()) < 50:
-            continue
         finite = torch.isfinite(box)
         scene_dir = Path(args.data) / args.split / sample.meta["scene"]
         instance = torch.from_numpy(np.load(scene_dir / "instance.npy")[sample.meta["target_idx"][0]])

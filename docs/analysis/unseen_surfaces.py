@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from itertools import islice
 from pathlib import Path
 
 import numpy as np
@@ -33,19 +34,13 @@ KINDS = ("floor", "ceiling", "walls", "furniture")
 def instance_kinds(scene_dir: Path) -> dict[int, str]:
     """Instance id -> one of KINDS, from the scene's ``meta["instances"]``."""
     meta = json.loads((scene_dir / "scene.json").read_text())["meta"]
-    kinds = {}
-    for inst in meta["instances"]:
-        name = inst["name"]
-        kinds[int(inst["id"])] = (
-            "floor"
-            if name == "floor"
-            else "ceiling"
-            if name == "ceiling"
-            else "walls"
-            if name.startswith("wall_")
-            else "furniture"
-        )
-    return kinds
+    return {int(inst["id"]): _kind(inst["name"]) for inst in meta["instances"]}
+
+
+def _kind(name: str) -> str:
+    if name in ("floor", "ceiling"):
+        return name
+    return "walls" if name.startswith("wall_") else "furniture"
 
 
 def main() -> None:
@@ -63,10 +58,12 @@ def main() -> None:
     )
     share: dict[str, list[float]] = {k: [] for k in KINDS}
     err: dict[tuple[str, str], list[float]] = {}
-    for i, (_, sample) in enumerate(iter_samples(args.data, config)):
-        if i >= args.samples:
-            break
+    for _, sample in islice(iter_samples(args.data, config), args.samples):
         src, tgt = sample.sources, sample.targets
+        unseen = tgt.valid & ~target_pixels_seen(sample)  # [S_tgt, H, W]
+        n_unseen = int(unseen.sum())
+        if n_unseen == 0:
+            continue
         scene_dir = Path(args.data) / args.split / sample.meta["scene"]
         kinds = instance_kinds(scene_dir)
         instance = torch.from_numpy(
@@ -78,14 +75,6 @@ def main() -> None:
             "Z3D": z3d.predict(sample, scale=scale, seed=seed).depth,
             "Reprojection": repro.predict(sample, scale=scale, seed=seed).depth,
         }
-        unseen = tgt.valid & ~target_pixels_seen(sample)  # [S_tgt, H, W]
-        ids = instance.numpy()
-        kind_of = np.full(ids.shape, "none", dtype=object)
-        for inst_id, kind in kinds.items():
-            kind_of[ids == inst_id] = kind
-        n_unseen = int(unseen.sum())
-        if n_unseen == 0:
-            continue
         aligned = {
             name: align_with_config(
                 depth, tgt.depth, tgt.valid & torch.isfinite(depth), config=config.alignment
@@ -93,7 +82,8 @@ def main() -> None:
             for name, depth in depths.items()
         }  # [S_tgt, H, W] each
         for kind in KINDS:
-            mask = unseen & torch.from_numpy(kind_of == kind)
+            ids = [i for i, k in kinds.items() if k == kind]
+            mask = unseen & torch.isin(instance, torch.tensor(ids, dtype=instance.dtype))
             share[kind].append(float(mask.sum()) / n_unseen)
             for name, depth in aligned.items():
                 rel = ((depth - tgt.depth).abs() / tgt.depth)[mask]
